@@ -1,0 +1,1 @@
+"""Dataset readers -> `Scene` (tracks in metres) -> `Windows` (observed/future pairs for predictors)."""

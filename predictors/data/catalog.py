@@ -1,0 +1,225 @@
+"""One entry point to every dataset: scene ids -> `Scene`, (dataset, setting, split) -> `Windows`.
+
+Scene ids carry their dataset: ``sdd:gates/video2``, ``ind:07``, ``eth-ucy:biwi_eth``,
+``synthetic:plaza`` (the embedded scene; ``synthetic:plaza-3`` for seed 3). Windows are cached
+(see `predictors.data.cache`) keyed by the input files' contents and the window config.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import logging
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from predictors.data import sdd, sdd_processed
+from predictors.data.cache import ArrayCache, cache_key
+from predictors.data.errors import DataNotFoundError
+from predictors.data.root import require_folder, resolve_data_root
+from predictors.data.scene import Scene
+from predictors.data.splits import IND_TEST_RECORDINGS, SDD_TEST_VIDEOS, SPLIT_NAMES, SplitSpec
+from predictors.data.windows import WindowConfig, Windows, concatenate, scene_windows
+
+log = logging.getLogger(__name__)
+
+DATASETS = ("sdd", "sdd-processed", "ind", "eth-ucy", "synthetic")
+#: Seeds of the embedded plaza "videos" of the synthetic dataset; the last two are val and test.
+SYNTHETIC_SEEDS = tuple(range(6))
+
+
+def _ind_module():
+    from predictors.data import ind
+
+    return ind
+
+
+def _ind_folder(root: Path) -> Path:
+    return _ind_module().resolve_ind_folder(require_folder(root, "ind"))
+
+
+def _synthetic_scene(name: str) -> Scene:
+    from predictors.data.synthetic import make_plaza_scene
+
+    if name == "plaza":
+        return make_plaza_scene(seed=0)
+    if name.startswith("plaza-") and name[6:].isdigit():
+        return make_plaza_scene(seed=int(name[6:]))
+    raise DataNotFoundError(f"unknown synthetic scene {name!r}", ["plaza", "plaza-<seed>"])
+
+
+def list_scenes(dataset: str, data_root: str | Path | None = None) -> list[str]:
+    """Scene ids available for ``dataset`` under the data root (synthetic needs none)."""
+    if dataset == "synthetic":
+        return ["synthetic:plaza" if s == 0 else f"synthetic:plaza-{s}" for s in SYNTHETIC_SEEDS]
+    root = resolve_data_root(data_root)
+    if dataset == "sdd":
+        return [f"sdd:{v}" for v in sdd.list_videos(root)]
+    if dataset == "ind":
+        return [f"ind:{r}" for r in _ind_module().list_recordings(_ind_folder(root))]
+    if dataset == "eth-ucy":
+        from predictors.data import eth_ucy
+
+        return [f"eth-ucy:{s}" for s in eth_ucy.list_scenes(root)]
+    raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
+
+
+def load_scene(scene_id: str, data_root: str | Path | None = None) -> Scene:
+    """Load a scene by id, e.g. ``sdd:gates/video2``, ``ind:07``, ``synthetic:plaza``."""
+    dataset, sep, name = scene_id.partition(":")
+    if not sep or not name:
+        raise ValueError(
+            f"scene id {scene_id!r} must be '<dataset>:<name>', e.g. 'sdd:gates/video2', 'ind:07', "
+            "'synthetic:plaza'"
+        )
+    if dataset == "synthetic":
+        return _synthetic_scene(name)
+    root = resolve_data_root(data_root)
+    if dataset == "sdd":
+        return sdd.load_scene(root, name)
+    if dataset == "ind":
+        return _ind_module().load_recording(_ind_folder(root), name, classes=None)
+    if dataset == "eth-ucy":
+        from predictors.data import eth_ucy
+
+        return eth_ucy.load_scene(root, name)
+    raise ValueError(f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected one of {DATASETS}")
+
+
+def expand_scene_pattern(pattern: str, data_root: str | Path | None = None) -> list[str]:
+    """Scene ids matching a glob such as ``sdd:gates/*`` (a plain id is returned as it is)."""
+    if not any(c in pattern for c in "*?["):
+        return [pattern]
+    dataset = pattern.partition(":")[0]
+    matches = [s for s in list_scenes(dataset, data_root) if fnmatch.fnmatchcase(s, pattern)]
+    if not matches:
+        raise DataNotFoundError(f"no scene matches {pattern!r}", list_scenes(dataset, data_root))
+    return matches
+
+
+def scene_input_files(scene_id: str, data_root: str | Path | None = None) -> list[Path]:
+    """The files a scene is built from, known without reading them (for cache keys).
+
+    The synthetic scenes are built from code, so their "input files" are the generator modules.
+    """
+    dataset, _, name = scene_id.partition(":")
+    if dataset == "synthetic":
+        from predictors import social_force
+        from predictors.data import synthetic
+
+        return [Path(synthetic.__file__), Path(social_force.__file__)]
+    root = resolve_data_root(data_root)
+    if dataset == "sdd":
+        folder = root / "sdd" / name.strip("/")
+        return [folder / "annotations.txt", root / "sdd" / "estimated_scales.yaml"]
+    if dataset == "ind":
+        folder = _ind_folder(root)
+        return sorted(folder.glob(f"{name}_*.csv"))
+    if dataset == "eth-ucy":
+        from predictors.data import eth_ucy
+
+        return [eth_ucy.resolve_sgan_folder(root) / "all_data" / f"{name}.txt"]
+    raise ValueError(f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected one of {DATASETS}")
+
+
+def load_scene_windows(
+    scene_id: str,
+    config: WindowConfig,
+    data_root: str | Path | None = None,
+    cache: ArrayCache | None = None,
+) -> Windows:
+    """Windows of one scene through the cache; the scene is only read on a cache miss."""
+    files = [f for f in scene_input_files(scene_id, data_root) if f.is_file()]
+    if not files:
+        raise DataNotFoundError(f"scene {scene_id!r} has no input files under the data root")
+    cache = cache or ArrayCache()
+    key = cache_key("scene-windows", files, {"scene": scene_id, "window": config.to_dict()})
+
+    def build() -> tuple[dict[str, np.ndarray], dict]:
+        return scene_windows(load_scene(scene_id, data_root), config).to_arrays(), {"scene": scene_id}
+
+    arrays, meta, _ = cache.get_or_build("scene-windows", key, build)
+    return Windows.from_arrays(arrays, meta)
+
+
+def processed_windows(
+    data_root: str | Path | None,
+    setting: str,
+    split: str,
+    split_spec: SplitSpec | None = None,
+    config: WindowConfig | None = None,
+    cache: ArrayCache | None = None,
+) -> Windows:
+    """The literature's SDD windows: Y-Net long-term or TrajNet short-term, train/val/test.
+
+    ``test`` is the published test split; ``train`` and ``val`` divide the published training
+    split by video (``split_spec``: its ``test`` list is ignored here, the files define test).
+    """
+    if split not in SPLIT_NAMES:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLIT_NAMES}")
+    root = resolve_data_root(data_root)
+    config = config or WindowConfig.preset(setting)
+    source = "test" if split == "test" else "train"
+    files = sdd_processed.input_files(root, setting, source)
+    cache = cache or ArrayCache()
+    key = cache_key(f"sdd-processed-{setting}-{source}", files, {"window": config.to_dict()})
+
+    def build() -> tuple[dict[str, np.ndarray], dict]:
+        return sdd_processed.read_split(root, setting, source, config).to_arrays(), {}
+
+    arrays, meta, _ = cache.get_or_build(f"sdd-processed-{setting}-{source}", key, build)
+    windows = Windows.from_arrays(arrays, meta)
+    if split == "test":
+        return windows
+    spec = split_spec or SplitSpec()
+    spec = SplitSpec(test=(), val_fraction=spec.val_fraction, seed=spec.seed, val=spec.val)
+    chosen = spec.select(windows.scene_ids, split)
+    out = windows.in_scenes(chosen)
+    if len(out) == 0:
+        raise DataNotFoundError(f"SDD {setting}-term {split} split is empty", windows.scene_ids)
+    return out
+
+
+def default_split_spec(dataset: str) -> SplitSpec:
+    if dataset == "ind":
+        return SplitSpec(test=IND_TEST_RECORDINGS)
+    if dataset == "synthetic":
+        return SplitSpec(test=("plaza-5",), val=("plaza-4",))
+    return SplitSpec(test=SDD_TEST_VIDEOS)
+
+
+def load_windows(
+    dataset: str,
+    setting: str,
+    split: str,
+    data_root: str | Path | None = None,
+    split_spec: SplitSpec | None = None,
+    config: WindowConfig | None = None,
+    cache: ArrayCache | None = None,
+    progress: bool = False,
+) -> Windows:
+    """Windows of one split. ``sdd-processed`` reads the literature's files; the others cut scenes."""
+    if dataset not in DATASETS:
+        raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
+    if split not in SPLIT_NAMES:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLIT_NAMES}")
+    if dataset == "sdd-processed":
+        return processed_windows(data_root, setting, split, split_spec, config, cache)
+    config = config or WindowConfig.preset(setting)
+    spec = split_spec or default_split_spec(dataset)
+    ids = list_scenes(dataset, data_root)
+    chosen = spec.select(ids, split)
+    if not chosen:
+        raise DataNotFoundError(
+            f"the {split} split of {dataset} is empty under this data root (split by video: "
+            f"test = {list(spec.test)})",
+            ids,
+        )
+    parts = []
+    for scene_id in tqdm(chosen, desc=f"{dataset} {setting} {split}", disable=not progress, unit="scene"):
+        parts.append(load_scene_windows(scene_id, config, data_root, cache))
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        raise DataNotFoundError(f"no {setting}-term windows in the {split} split of {dataset}", chosen)
+    return concatenate(parts)

@@ -1,0 +1,268 @@
+"""The literature's processed SDD splits: Y-Net long-term windows and TrajNet short-term windows.
+
+- Long term (Y-Net): ``sdd_processed/ynet_pickles_pixels/{train,test}_longterm.csv``, columns
+  ``trackId, frame, x, y, sceneId, metaId`` in pixels of the original frame, 35 rows per
+  ``metaId`` at 1 fps (frames 30 apart): 5 observed + 30 predicted.
+- Short term (TrajNet, SocialVAE copy): ``sdd_processed/ynet_trajnet_split_socialvae_metres/
+  {train,test}/<scene>_<N>.txt``, whitespace-separated ``frame id x y`` in metres, 20 rows per id
+  at 2.5 fps (frames 12 apart): 8 observed + 12 predicted. Pixels = metres / the video's
+  version-A ratio in ``H_SDD.txt``; long-term pixels become metres with the same ratio, so both
+  settings round-trip exactly.
+
+Each window's neighbours are the other windows of the same video recorded at the same frames.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from predictors.data.errors import DataFormatError, DataNotFoundError
+from predictors.data.root import require_folder
+from predictors.data.scene import FrameIndex, Track
+from predictors.data.sdd import SDD_FPS, load_h_ratios, video_id_from_key
+from predictors.data.windows import WindowConfig, Windows, concatenate, gather_neighbours
+
+LONG_DIR = "ynet_pickles_pixels"
+SHORT_DIR = "ynet_trajnet_split_socialvae_metres"
+SPLITS = ("train", "test")
+
+
+def h_ratios(root: Path) -> dict[str, float]:
+    """Version-A ratios (metres per pixel) keyed ``gates_2``, from the first H_SDD.txt found."""
+    for path in (root / "sdd_processed" / SHORT_DIR / "H_SDD.txt", root / "sdd" / "H_SDD.txt"):
+        if path.is_file():
+            return load_h_ratios(path)
+    raise DataNotFoundError(
+        f"no H_SDD.txt under {root}/sdd_processed/{SHORT_DIR} or {root}/sdd: it gives the metres-per-pixel "
+        "ratio of each video"
+    )
+
+
+def available_splits(root: Path, setting: str) -> list[str]:
+    """Which of train/test exist for a setting under this data root."""
+    base = root / "sdd_processed"
+    if setting == "long":
+        return [s for s in SPLITS if (base / LONG_DIR / f"{s}_longterm.csv").is_file()]
+    if setting == "short":
+        return [s for s in SPLITS if any((base / SHORT_DIR / s).glob("*.txt"))]
+    raise ValueError(f"unknown setting {setting!r}; expected 'long' or 'short'")
+
+
+def input_files(root: Path, setting: str, split: str) -> list[Path]:
+    """The files a processed split is read from (for cache keys)."""
+    base = require_folder(root, "sdd_processed")
+    if setting == "long":
+        files = [base / LONG_DIR / f"{split}_longterm.csv"]
+    elif setting == "short":
+        files = sorted((base / SHORT_DIR / split).glob("*.txt"))
+    else:
+        raise ValueError(f"unknown setting {setting!r}; expected 'long' or 'short'")
+    files = [f for f in files if f.is_file()]
+    if not files:
+        raise DataNotFoundError(
+            f"no SDD {setting}-term {split} split under {base}",
+            [f"{setting}/{s}" for s in available_splits(root, setting)],
+        )
+    ratio_file = base / SHORT_DIR / "H_SDD.txt"
+    return [*files, ratio_file if ratio_file.is_file() else root / "sdd" / "H_SDD.txt"]
+
+
+def read_longterm_csv(path: Path, ratios: dict[str, float], config: WindowConfig) -> Windows:
+    """Y-Net long-term windows (pixels) -> `Windows` in metres."""
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise DataFormatError(
+                path, "empty file", expected="a header trackId,frame,x,y,sceneId,metaId"
+            ) from None
+        need = ("trackId", "frame", "x", "y", "sceneId", "metaId")
+        missing = [c for c in need if c not in header]
+        if missing:
+            raise DataFormatError(
+                path, f"header lacks {missing}", line=1, expected=f"columns {', '.join(need)}"
+            )
+        col = [header.index(c) for c in need]
+        track, frame, xy, scene, meta, line = [], [], [], [], [], []
+        for n, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            if len(row) != len(header):
+                raise DataFormatError(
+                    path, f"{len(row)} fields", line=n, expected=f"{len(header)} comma-separated"
+                )
+            try:
+                track.append(int(float(row[col[0]])))
+                frame.append(int(float(row[col[1]])))
+                xy.append((float(row[col[2]]), float(row[col[3]])))
+                meta.append(int(float(row[col[5]])))
+            except ValueError:
+                raise DataFormatError(
+                    path,
+                    f"non-numeric field in {row!r}",
+                    line=n,
+                    expected="numeric trackId, frame, x, y, metaId",
+                ) from None
+            scene.append(row[col[4]])
+            line.append(n)
+    px = np.asarray(xy, np.float64).reshape(-1, 2)
+    scene_arr = np.asarray(scene)
+    scale = _scene_scales(path, scene_arr, ratios)
+    return rows_to_windows(
+        path,
+        scene_arr,
+        np.asarray(track, np.int64),
+        np.asarray(meta, np.int64),
+        np.asarray(frame, np.int64),
+        px * scale[:, None],
+        scale,
+        np.asarray(line, np.int64),
+        config,
+    )
+
+
+def read_trajnet_folder(folder: Path, ratios: dict[str, float], config: WindowConfig) -> Windows:
+    """TrajNet windows (metres, one txt per video) -> `Windows`."""
+    files = sorted(folder.glob("*.txt"))
+    if not files:
+        raise DataNotFoundError(f"no TrajNet .txt files in {folder}")
+    parts = []
+    for path in files:
+        key = path.stem
+        try:
+            arr = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        except ValueError as exc:
+            _raise_bad_txt_line(path)
+            raise DataFormatError(path, str(exc), expected="4 numeric columns: frame id x y") from None
+        if arr.shape[1] != 4:
+            raise DataFormatError(path, f"{arr.shape[1]} columns", line=1, expected="4 columns: frame id x y")
+        n = arr.shape[0]
+        scene_arr = np.full(n, key)
+        scale = _scene_scales(path, scene_arr, ratios)
+        ids = arr[:, 1]
+        if not np.array_equal(ids, np.round(ids)):
+            raise DataFormatError(path, "non-integer window id", expected="integer ids")
+        parts.append(
+            rows_to_windows(
+                path,
+                scene_arr,
+                ids.astype(np.int64),
+                ids.astype(np.int64),
+                arr[:, 0].astype(np.int64),
+                arr[:, 2:4],
+                scale,
+                np.arange(1, n + 1),
+                config,
+            )
+        )
+    return concatenate(parts)
+
+
+def _raise_bad_txt_line(path: Path) -> None:
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 4:
+            raise DataFormatError(path, f"{len(fields)} fields", line=n, expected="4 columns: frame id x y")
+        try:
+            [float(f) for f in fields]
+        except ValueError:
+            raise DataFormatError(
+                path, f"non-numeric field in {line!r}", line=n, expected="frame id x y"
+            ) from None
+
+
+def _scene_scales(path: Path, scene: np.ndarray, ratios: dict[str, float]) -> np.ndarray:
+    keys = np.unique(scene)
+    missing = [k for k in keys if k not in ratios]
+    if missing:
+        raise DataNotFoundError(f"{path}: no metres-per-pixel ratio in H_SDD.txt for {missing}", ratios)
+    lut = {k: ratios[k] for k in keys}
+    return np.vectorize(lut.__getitem__, otypes=[np.float64])(scene)
+
+
+def rows_to_windows(
+    path: Path,
+    scene: np.ndarray,
+    track: np.ndarray,
+    window_id: np.ndarray,
+    frame: np.ndarray,
+    xy_m: np.ndarray,
+    scale: np.ndarray,
+    line: np.ndarray,
+    config: WindowConfig,
+) -> Windows:
+    """Group rows by (scene, window id) into windows and check each has the configured shape."""
+    step = round(SDD_FPS / config.fps)
+    parts = []
+    for key in np.unique(scene):
+        sel = np.flatnonzero(scene == key)
+        order = sel[np.lexsort((frame[sel], window_id[sel]))]
+        wid = window_id[order]
+        starts = np.flatnonzero(np.r_[True, wid[1:] != wid[:-1]])
+        sizes = np.diff(np.r_[starts, wid.size])
+        bad = np.flatnonzero(sizes != config.window)
+        if bad.size:
+            b = starts[bad[0]]
+            raise DataFormatError(
+                path,
+                f"window {int(wid[b])} of {key} has {int(sizes[bad[0]])} rows",
+                line=int(line[order[b]]),
+                expected=f"{config.window} rows ({config.obs_len} observed + {config.pred_len} predicted)",
+            )
+        rows = order.reshape(-1, config.window)
+        f = frame[rows]
+        gaps = np.flatnonzero(np.any(np.diff(f, axis=1) != step, axis=1))
+        if gaps.size:
+            g = gaps[0]
+            raise DataFormatError(
+                path,
+                f"window {int(wid[starts[g]])} of {key} has frames {f[g, :4].tolist()}...",
+                line=int(line[rows[g, 0]]),
+                expected=f"frames {step} apart ({config.fps:g} fps at {SDD_FPS:g} fps video)",
+            )
+        pos = xy_m[rows]
+        if not np.isfinite(pos).all():
+            g = int(np.flatnonzero(~np.isfinite(pos).all(axis=(1, 2)))[0])
+            raise DataFormatError(
+                path, f"non-finite coordinate in window {int(wid[starts[g]])}", line=int(line[rows[g, 0]])
+            )
+        agents = track[rows[:, 0]]
+        tracks = [Track(int(a), "Pedestrian", fr, p) for a, fr, p in zip(agents, f, pos, strict=True)]
+        nb, nm = gather_neighbours(FrameIndex(tracks), agents, f, pos, agents, config.max_neighbours)
+        n = rows.shape[0]
+        parts.append(
+            Windows(
+                obs=pos[:, : config.obs_len].copy(),
+                fut=pos[:, config.obs_len :].copy(),
+                scene_index=np.zeros(n, np.int64),
+                scene_ids=[f"sdd:{video_id_from_key(str(key))}"],
+                meters_per_pixel=scale[rows[:, 0]],
+                agent_id=agents,
+                start_frame=f[:, 0].copy(),
+                fps=config.fps,
+                neighbours=nb,
+                neighbour_mask=nm,
+                meta={"config": config.to_dict(), "source": str(path)},
+            )
+        )
+    if not parts:
+        raise DataFormatError(path, "no windows", expected="at least one window")
+    return concatenate(parts)
+
+
+def read_split(root: Path, setting: str, split: str, config: WindowConfig | None = None) -> Windows:
+    """Read one processed split (``long``/``short`` x ``train``/``test``) without caching."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown processed split {split!r}; the files hold {SPLITS}")
+    config = config or WindowConfig.preset(setting)
+    files = input_files(root, setting, split)
+    ratios = h_ratios(root)
+    if setting == "long":
+        return read_longterm_csv(files[0], ratios, config)
+    return read_trajnet_folder(files[0].parent, ratios, config)

@@ -1,0 +1,59 @@
+"""Per-scene counts for ``dilong data summary``: agents by class, pedestrian tracks, windows."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from predictors.data import catalog, sdd_processed
+from predictors.data.root import resolve_data_root
+from predictors.data.scene import PEDESTRIAN, Scene
+from predictors.data.windows import WindowConfig, count_windows
+
+
+def scene_summary(scene: Scene) -> dict:
+    """Counts for one scene; ``pedestrian_tracks`` = distinct Pedestrian ids with a non-lost row."""
+    return {
+        "agents_by_class": scene.agents_by_class(),
+        "pedestrian_tracks": len({t.agent_id for t in scene.tracks if t.label == PEDESTRIAN and len(t)}),
+        "windows_long": count_windows(scene, WindowConfig.preset("long")),
+        "windows_short": count_windows(scene, WindowConfig.preset("short")),
+        "duration_s": round((scene.frame_range[1] - scene.frame_range[0] + 1) / scene.fps, 2),
+        "fps": scene.fps,
+        "meters_per_pixel": scene.meters_per_pixel,
+    }
+
+
+def processed_summary(root: Path, progress: bool = False) -> dict[str, dict]:
+    """Window counts of the processed SDD splits per video (and which published split it is in)."""
+    out: dict[str, dict] = {}
+    jobs = [(s, sp) for s in ("long", "short") for sp in sdd_processed.available_splits(root, s)]
+    for setting, split in tqdm(jobs, desc="sdd-processed", disable=not progress, unit="split"):
+        windows = sdd_processed.read_split(root, setting, split)
+        for scene_id, n in windows.counts_by_scene().items():
+            entry = out.setdefault(
+                scene_id.removeprefix("sdd:"),
+                {"agents_by_class": {}, "pedestrian_tracks": None, "windows_long": 0, "windows_short": 0},
+            )
+            entry[f"windows_{setting}"] += n
+            entry.setdefault("splits", {})[setting] = split
+            if setting == "long":
+                sel = windows.scene_index == windows.scene_ids.index(scene_id)
+                entry["pedestrian_tracks"] = int(np.unique(windows.agent_id[sel]).size)
+                entry["agents_by_class"] = {PEDESTRIAN: entry["pedestrian_tracks"]}
+    return dict(sorted(out.items()))
+
+
+def summarize(dataset: str, data_root: str | Path | None = None, progress: bool = False) -> dict[str, dict]:
+    """Mapping from scene id (without dataset prefix, e.g. ``gates/video2``) to its counts."""
+    if dataset == "sdd-processed":
+        return processed_summary(resolve_data_root(data_root), progress)
+    ids = catalog.list_scenes(dataset, data_root)
+    load: Callable[[str], Scene] = lambda sid: catalog.load_scene(sid, data_root)  # noqa: E731
+    out = {}
+    for scene_id in tqdm(ids, desc=f"{dataset} summary", disable=not progress, unit="scene"):
+        out[scene_id.split(":", 1)[1]] = scene_summary(load(scene_id))
+    return out

@@ -1,0 +1,104 @@
+"""The literature's processed SDD splits: window shapes, fps, units and the pixel round trip."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from predictors.data import catalog, sdd_processed
+from predictors.data.errors import DataFormatError, DataNotFoundError
+from predictors.data.windows import WindowConfig
+
+
+def test_longterm_csv_windows(data_root: Path, cache_dir: Path) -> None:
+    test = catalog.load_windows("sdd-processed", "long", "test", data_root)
+    assert len(test) == 330  # Y-Net test_longterm minus the held-out little_* scenes
+    assert test.obs.shape == (330, 5, 2) and test.fut.shape == (330, 30, 2)
+    assert test.fps == 1.0
+    # units: metres, so a pedestrian moves well under 3 m between 1 s steps
+    steps = np.linalg.norm(np.diff(test.trajectories, axis=1), axis=-1)
+    assert np.median(steps) < 2.0 and np.median(steps) > 0.1
+    # pixels round trip: metres / ratio gives back the CSV's pixels exactly
+    path = data_root / "sdd_processed" / "ynet_pickles_pixels" / "test_longterm.csv"
+    with open(path) as fh:
+        first = next(csv.DictReader(fh))
+    i = int(
+        np.flatnonzero((test.agent_id == int(first["trackId"])) & (test.start_frame == int(first["frame"])))[
+            0
+        ]
+    )
+    px = test.obs[i, 0] / test.meters_per_pixel[i]
+    np.testing.assert_allclose(px, [float(first["x"]), float(first["y"])], atol=1e-9)
+    assert test.scene_of(i) == "sdd:" + first["sceneId"].replace("_", "/video")
+
+
+def test_trajnet_short_windows_in_metres(data_root: Path, cache_dir: Path) -> None:
+    test = catalog.load_windows("sdd-processed", "short", "test", data_root)
+    assert len(test) == 2191 and test.obs.shape[1:] == (8, 2) and test.fut.shape[1:] == (12, 2)
+    assert test.fps == 2.5
+    ratios = sdd_processed.h_ratios(data_root)
+    raw = np.loadtxt(
+        data_root / "sdd_processed" / "ynet_trajnet_split_socialvae_metres" / "test" / "coupa_0.txt"
+    )
+    wid = raw[0, 1]
+    rows = raw[raw[:, 1] == wid]
+    sel = np.flatnonzero(
+        (test.agent_id == int(wid)) & (test.scene_index == test.scene_ids.index("sdd:coupa/video0"))
+    )
+    np.testing.assert_allclose(test.trajectories[sel[0]], rows[:, 2:4])
+    np.testing.assert_allclose(test.meters_per_pixel[sel[0]], ratios["coupa_0"])
+
+
+def test_validation_is_carved_from_train_by_video(data_root: Path, cache_dir: Path) -> None:
+    train = catalog.load_windows("sdd-processed", "long", "train", data_root)
+    val = catalog.load_windows("sdd-processed", "long", "val", data_root)
+    test = catalog.load_windows("sdd-processed", "long", "test", data_root)
+    assert len(train) + len(val) == 1120
+    train_v, val_v, test_v = (set(w.counts_by_scene()) for w in (train, val, test))
+    assert val_v and not (train_v & val_v) and not (val_v & test_v) and not (train_v & test_v)
+    again = catalog.load_windows("sdd-processed", "long", "val", data_root)
+    assert set(again.counts_by_scene()) == val_v  # deterministic
+
+
+def test_neighbours_are_other_agents_at_the_same_frames(data_root: Path, cache_dir: Path) -> None:
+    w = catalog.load_windows("sdd-processed", "short", "test", data_root)
+    i = int(np.argmax(w.neighbour_mask.any(axis=2).sum(axis=1)))
+    k = int(np.flatnonzero(w.neighbour_mask[i, 0])[0])
+    nb = w.neighbours[i, 0, k]
+    same_scene = np.flatnonzero((w.scene_index == w.scene_index[i]) & (w.agent_id != w.agent_id[i]))
+    frame = w.start_frame[i] + 12 * k
+    found = False
+    for j in same_scene:
+        offset = frame - w.start_frame[j]
+        if offset % 12 == 0 and 0 <= offset // 12 < 20:
+            found |= bool(np.allclose(w.trajectories[j, offset // 12], nb, atol=1e-5))
+    assert found
+
+
+def test_root_with_only_a_test_split(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
+    base = tmp_path / "sdd_processed" / "ynet_pickles_pixels"
+    base.mkdir(parents=True)
+    (base / "test_longterm.csv").write_bytes(
+        (data_root / "sdd_processed" / "ynet_pickles_pixels" / "test_longterm.csv").read_bytes()
+    )
+    (tmp_path / "sdd").mkdir()
+    (tmp_path / "sdd" / "H_SDD.txt").write_bytes((data_root / "sdd" / "H_SDD.txt").read_bytes())
+    assert len(catalog.load_windows("sdd-processed", "long", "test", tmp_path)) == 330
+    with pytest.raises(DataNotFoundError, match=r"no SDD long-term train split.*long/test"):
+        catalog.load_windows("sdd-processed", "long", "train", tmp_path)
+
+
+def test_malformed_window_is_named(tmp_path: Path, data_root: Path) -> None:
+    src = (data_root / "sdd_processed" / "ynet_pickles_pixels" / "test_longterm.csv").read_text().splitlines()
+    bad = tmp_path / "test_longterm.csv"
+    bad.write_text("\n".join(src[:1] + src[2:40]) + "\n")  # first window loses a row
+    with pytest.raises(
+        DataFormatError, match=r"test_longterm.csv, line \d+: window 0 of coupa_0 has 34 rows"
+    ):
+        sdd_processed.read_longterm_csv(bad, sdd_processed.h_ratios(data_root), WindowConfig.preset("long"))
+    bad.write_text("\n".join([src[0], src[1].replace("1608.0", "abc"), *src[2:36]]) + "\n")
+    with pytest.raises(DataFormatError, match=r"line 2: non-numeric field"):
+        sdd_processed.read_longterm_csv(bad, sdd_processed.h_ratios(data_root), WindowConfig.preset("long"))
