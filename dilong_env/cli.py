@@ -1,0 +1,227 @@
+"""The ``dilong`` command. Thin: each subcommand parses its arguments and calls one package function.
+
+Errors in the user's input (a missing data root, a malformed file, an unknown option value) are
+printed as one plain sentence and exit with status 2; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from dilong_env.tables import format_table
+
+log = logging.getLogger("dilong")
+
+
+def _add_data_root(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--data-root",
+        default=None,
+        help="folder holding sdd/, sdd_processed/, sdd_semantic/, ind/ ... (default: $DILONG_DATA_ROOT)",
+    )
+
+
+# --------------------------------------------------------------------------- data
+def cmd_data_summary(args: argparse.Namespace) -> int:
+    from predictors.atomic import atomic_write_json
+    from predictors.data.summary import summarize
+
+    summary = summarize(args.dataset, args.data_root, progress=not args.quiet)
+    classes = sorted({c for s in summary.values() for c in s["agents_by_class"]})
+    rows = [
+        [
+            sid,
+            *(s["agents_by_class"].get(c, 0) for c in classes),
+            s["pedestrian_tracks"],
+            s["windows_long"],
+            s["windows_short"],
+        ]
+        for sid, s in summary.items()
+    ]
+    if rows:
+        total = ["total", *(sum(r[1 + i] for r in rows) for i in range(len(classes)))]
+        total += [sum(r[-3] or 0 for r in rows), sum(r[-2] for r in rows), sum(r[-1] for r in rows)]
+        rows.append(total)
+    headers = ["scene", *classes, "ped tracks", "windows long", "windows short"]
+    print(f"{args.dataset}: {len(summary)} scenes")
+    print(format_table(headers, rows))
+    if args.json:
+        atomic_write_json(args.json, summary)
+        print(f"wrote {args.json}")
+    return 0
+
+
+# --------------------------------------------------------------------------- predict
+def cmd_predict_eval(args: argparse.Namespace) -> int:
+    from predictors.atomic import atomic_write_json
+    from predictors.evaluation import EvalConfig, evaluate
+
+    config = EvalConfig(
+        predictor=args.predictor,
+        dataset=args.dataset,
+        setting=args.setting,
+        split=args.split,
+        samples=args.samples,
+        seeds=args.seeds,
+        checkpoint=args.checkpoint,
+        data_root=args.data_root,
+    )
+    result = evaluate(config, progress=not args.quiet)
+    print(format_eval_result(result))
+    if args.json:
+        atomic_write_json(args.json, result)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def format_eval_result(result: dict) -> str:
+    """The table `dilong predict eval` prints: metrics with mean +- std over seeds."""
+
+    def cell(metric: str) -> str:
+        mean, std = result.get(metric), result.get(f"{metric}_std")
+        if mean is None:
+            return "n/a"
+        return f"{mean:.3f} +- {std:.3f}"
+
+    unit = result["unit"]
+    headers = ["predictor", f"ADE ({unit})", f"FDE ({unit})", f"KDE-NLL ({unit})",
+               f"miss rate (>{result['miss_threshold']:g} {unit})", "agents"]  # fmt: skip
+    row = [
+        result["predictor"],
+        cell("ade"),
+        cell("fde"),
+        cell("kde_nll"),
+        cell("miss_rate"),
+        result["n_agents"],
+    ]
+    if unit == "px":
+        headers[4:4] = ["ADE (m)", "FDE (m)"]
+        row[4:4] = [cell("ade_m"), cell("fde_m")]
+    title = (
+        f"{result['dataset']} {result['setting']}-term {result['split']} split, best of {result['samples']}, "
+        f"{result['seeds']} seeds"
+    )
+    notes = []
+    if result.get("kde_nll") is None:
+        notes.append("KDE-NLL is undefined for a deterministic predictor (all samples equal)")
+    if "fitted_on" in result:
+        notes.append(f"noise scales fitted on: {result['fitted_on'] or 'nothing (published defaults)'}")
+    return "\n".join([title, format_table(headers, [row]), *notes])
+
+
+# --------------------------------------------------------------------------- demo
+def cmd_demo(args: argparse.Namespace) -> int:
+    from predictors.data.summary import scene_summary
+    from predictors.data.synthetic import make_plaza_scene
+
+    t0 = time.perf_counter()
+    scene = make_plaza_scene(seed=args.seed)
+    built = time.perf_counter() - t0
+    s = scene_summary(scene)
+    width, height = scene.extent_m
+    print(f"embedded scene {scene.scene_id}: {width:.1f} m x {height:.1f} m, built in {built:.2f} s")
+    rows = [
+        ["agents by class", ", ".join(f"{k} {v}" for k, v in s["agents_by_class"].items())],
+        ["pedestrian tracks", s["pedestrian_tracks"]],
+        ["duration", f"{s['duration_s']:.0f} s at {s['fps']:g} fps"],
+        ["long-term windows (1 fps, 5+30)", s["windows_long"]],
+        ["short-term windows (2.5 fps, 8+12)", s["windows_short"]],
+        ["metres per pixel", s["meters_per_pixel"]],
+    ]
+    print(format_table(["", "value"], rows))
+    if args.out:
+        import cv2
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        from predictors.atomic import atomic_path
+
+        with atomic_path(out / "embedded_scene.png", suffix=".png") as tmp:
+            cv2.imwrite(str(tmp), scene.reference_image)
+        print(f"wrote {out / 'embedded_scene.png'}")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dilong", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    parser.add_argument("--version", action="version", version=f"dilong-crowd {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    data = sub.add_parser("data", help="inspect datasets").add_subparsers(dest="action", required=True)
+    p = data.add_parser("summary", help="per-scene agents by class, pedestrian tracks and window counts")
+    _add_data_root(p)
+    p.add_argument(
+        "--dataset",
+        default="sdd",
+        choices=["sdd", "sdd-processed", "ind", "eth-ucy", "synthetic"],
+        help="which dataset to summarise (default: sdd)",
+    )
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_data_summary)
+
+    predict = sub.add_parser("predict", help="evaluate forecasters").add_subparsers(
+        dest="action", required=True
+    )
+    p = predict.add_parser("eval", help="best-of-K ADE/FDE, KDE-NLL and miss rate on the literature's splits")
+    p.add_argument("--predictor", required=True, help="cv, cv-sampled, linear, oracle, dilong")
+    p.add_argument(
+        "--checkpoint", default=None, help="model weights (dilong) or fitted parameters (cv-sampled)"
+    )
+    p.add_argument("--dataset", default="sdd", choices=["sdd", "ind"], help="sdd = the processed SDD splits")
+    p.add_argument(
+        "--setting", default="long", choices=["long", "short"], help="long: 1 fps 5+30; short: 2.5 fps 8+12"
+    )
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    _add_data_root(p)
+    p.add_argument("--samples", type=int, default=20, help="K of best-of-K (default 20)")
+    p.add_argument("--seeds", type=int, default=3, help="sampling runs; mean and std over them (default 3)")
+    p.add_argument("--json", type=Path, default=None, help="also write the result record to this JSON file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_predict_eval)
+
+    p = sub.add_parser("demo", help="the main job on the embedded scene (no data needed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the embedded scene")
+    p.add_argument("--out", type=Path, default=None, help="folder for the demo's files (images, results)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def _version() -> str:
+    from dilong_env import __version__
+
+    return __version__
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from predictors.data.errors import DataError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.debug else logging.WARNING, format="%(levelname)s %(message)s"
+    )
+    try:
+        return int(args.func(args) or 0)
+    except (DataError, ValueError, FileNotFoundError) as exc:
+        if args.debug:
+            raise
+        print(f"dilong: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dilong: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

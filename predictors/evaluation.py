@@ -1,0 +1,174 @@
+"""Forecast evaluation on the literature's splits: best-of-K ADE/FDE, KDE-NLL, miss rate over seeds.
+
+SDD uses the processed splits (Y-Net long-term windows, TrajNet short-term windows) and reports in
+pixels of the original frame (the literature's unit) and in metres; inD uses recordings 00-06 as
+test and reports in metres.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from predictors.baselines import ConstantVelocitySampled
+from predictors.data import catalog
+from predictors.data.errors import DataNotFoundError
+from predictors.data.windows import Windows
+from predictors.metrics import MISS_THRESHOLDS, evaluate_forecast
+from predictors.protocol import LONG_TERM, SHORT_TERM, ForecastSetting, PredictionRequest, Predictor
+from predictors.registry import available_predictors, make_predictor
+
+log = logging.getLogger(__name__)
+
+EVAL_DATASETS = {"sdd": "sdd-processed", "ind": "ind"}
+SETTINGS = {"long": LONG_TERM, "short": SHORT_TERM}
+METRICS = ("ade", "fde", "kde_nll", "miss_rate", "ade_m", "fde_m")
+
+
+@dataclass
+class EvalConfig:
+    """What to evaluate; defaults follow the literature (best of 20, 3 seeds, the test split)."""
+
+    predictor: str = "cv"
+    dataset: str = "sdd"  # "sdd" (processed SDD splits) or "ind"
+    setting: str = "long"  # "long" (1 fps, 5 + 30) or "short" (2.5 fps, 8 + 12)
+    split: str = "test"  # "test", "val" (carved from train by video) or "train"
+    samples: int = 20  # K of best-of-K
+    seeds: int = 3  # independent sampling runs; mean and std over them
+    checkpoint: str | None = None  # model weights, or fitted baseline parameters (JSON)
+    data_root: str | None = None  # default: $DILONG_DATA_ROOT
+    batch_size: int = 1024  # windows per predictor call
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.dataset not in EVAL_DATASETS:
+            raise ValueError(f"unknown dataset {self.dataset!r}; expected one of {sorted(EVAL_DATASETS)}")
+        if self.setting not in SETTINGS:
+            raise ValueError(f"unknown setting {self.setting!r}; expected one of {sorted(SETTINGS)}")
+        if self.split not in ("train", "val", "test"):
+            raise ValueError(f"unknown split {self.split!r}; expected train, val or test")
+        if self.samples < 1 or self.seeds < 1 or self.batch_size < 1:
+            raise ValueError("samples, seeds and batch_size must be at least 1")
+
+    @property
+    def forecast_setting(self) -> ForecastSetting:
+        return SETTINGS[self.setting]
+
+
+def load_eval_windows(config: EvalConfig, split: str | None = None) -> Windows:
+    return catalog.load_windows(
+        EVAL_DATASETS[config.dataset], config.setting, split or config.split, config.data_root
+    )
+
+
+def build_predictor(config: EvalConfig) -> tuple[Predictor, dict]:
+    """The predictor to evaluate and a note of how it was set up (fitted on which split, ...)."""
+    name = config.predictor
+    if name not in available_predictors() and name != "dilong":
+        raise ValueError(f"unknown predictor {name!r}; available: {', '.join(available_predictors())}")
+    setting = config.forecast_setting
+    if name == "cv-sampled":
+        if config.checkpoint:
+            path = Path(config.checkpoint)
+            if not path.is_file():
+                raise FileNotFoundError(f"checkpoint {path} does not exist")
+            try:
+                predictor = ConstantVelocitySampled.from_dict(json.loads(path.read_text()))
+            except (json.JSONDecodeError, ValueError, TypeError) as exc:
+                raise ValueError(f"{path} is not a cv-sampled parameter file: {exc}") from None
+            _check_setting(predictor, setting, path)
+            return predictor, {"fitted_on": str(path)}
+        try:
+            train = load_eval_windows(config, "train")
+        except DataNotFoundError as exc:
+            log.warning("cv-sampled uses its published defaults: no training split to fit on (%s)", exc)
+            return make_predictor(name, setting=setting), {"fitted_on": None}
+        predictor = ConstantVelocitySampled.fit(train.obs, train.fut, fps=setting.fps)
+        return predictor, {"fitted_on": f"{config.dataset} {config.setting} train ({len(train)} windows)"}
+    if config.checkpoint and name != "dilong":
+        raise ValueError(f"predictor {name!r} takes no checkpoint (got --checkpoint {config.checkpoint})")
+    kwargs = {"checkpoint": config.checkpoint} if name == "dilong" and config.checkpoint else {}
+    predictor = make_predictor(name, setting=setting, **kwargs)
+    _check_setting(predictor, setting, config.checkpoint)
+    return predictor, {}
+
+
+def _check_setting(predictor: Predictor, setting: ForecastSetting, source: object) -> None:
+    got = (predictor.fps, predictor.obs_len, predictor.pred_len)
+    want = (setting.fps, setting.obs_len, setting.pred_len)
+    if not np.allclose(got, want):
+        raise ValueError(
+            f"predictor {predictor.name} ({source}) works at fps {got[0]:g} with {got[1]}+{got[2]} steps, "
+            f"but the {setting.name}-term setting needs fps {want[0]:g} with {want[1]}+{want[2]}"
+        )
+
+
+def forecast_windows(
+    predictor: Predictor, windows: Windows, samples: int, seed: int, batch_size: int = 1024, progress=None
+) -> np.ndarray:
+    """(N, S, K_f, 2) metre samples for every window, in batches, from one seeded generator."""
+    rng = np.random.default_rng(seed)
+    k_p = windows.obs_len
+    out = np.empty((len(windows), samples, windows.pred_len, 2))
+    for start in range(0, len(windows), batch_size):
+        sl = slice(start, start + batch_size)
+        request = PredictionRequest(
+            history=windows.obs[sl],
+            neighbours=windows.neighbours[sl, :, :k_p].astype(np.float64),
+            neighbour_mask=windows.neighbour_mask[sl, :, :k_p],
+            future=windows.fut[sl] if predictor.name == "oracle" else None,
+        )
+        out[sl] = predictor.predict(request, samples, rng).samples
+        if progress is not None:
+            progress.update(1)
+    return out
+
+
+def evaluate(config: EvalConfig, progress: bool = True) -> dict:
+    """Run the evaluation and return the result record (the ``--json`` contents)."""
+    windows = load_eval_windows(config)
+    predictor, setup = build_predictor(config)
+    key = (config.dataset, config.setting)
+    threshold, unit = MISS_THRESHOLDS[key]
+    pixels = unit == "px"
+    scale = 1.0 / windows.meters_per_pixel if pixels else np.ones(len(windows))
+    per_seed = []
+    n_batches = math.ceil(len(windows) / config.batch_size)
+    with tqdm(total=n_batches * config.seeds, desc=f"{predictor.name} {config.dataset} {config.setting}",
+              disable=not progress, unit="batch") as bar:  # fmt: skip
+        for seed in range(config.seeds):
+            samples = forecast_windows(predictor, windows, config.samples, seed, config.batch_size, bar)
+            scores = evaluate_forecast(
+                samples, windows.fut, unit_scale=scale, miss_threshold=(threshold, unit)
+            )
+            metres = evaluate_forecast(samples, windows.fut) if pixels else scores
+            scores["ade_m"], scores["fde_m"] = metres["ade"], metres["fde"]
+            per_seed.append(scores)
+    result: dict = {
+        "predictor": predictor.name,
+        "dataset": config.dataset,
+        "setting": config.setting,
+        "split": config.split,
+        "unit": unit,
+        "n_agents": int(per_seed[0]["n_agents"]),
+        "samples": config.samples,
+        "seeds": config.seeds,
+        "miss_threshold": threshold,
+        "kde_nll_degenerate_steps": int(per_seed[0]["kde_nll_degenerate_steps"]),
+        "kde_nll_steps": int(per_seed[0]["kde_nll_steps"]),
+        "scenes": windows.counts_by_scene(),
+        "checkpoint": config.checkpoint,
+        **setup,
+    }
+    for metric in METRICS:
+        values = np.array([s[metric] for s in per_seed], dtype=np.float64)
+        finite = values[np.isfinite(values)]
+        result[metric] = float(finite.mean()) if finite.size else None
+        result[f"{metric}_std"] = float(finite.std()) if finite.size else None
+    return result

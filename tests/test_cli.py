@@ -1,0 +1,41 @@
+"""The ``dilong`` command: data summary output and JSON, plain-words errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from dilong_env.cli import main
+
+
+def test_data_summary_json_on_real_sdd(data_root: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "summary.json"
+    assert main(["data", "summary", "--data-root", str(data_root), "--json", str(out), "--quiet"]) == 0
+    summary = json.loads(out.read_text())
+    assert len(summary) == 18
+    entry = summary["gates/video2"]
+    assert set(entry) >= {"agents_by_class", "pedestrian_tracks", "windows_long", "windows_short"}
+    assert entry["pedestrian_tracks"] == 56  # distinct Pedestrian ids with a row not lost
+    assert entry["agents_by_class"]["Biker"] == 67
+    printed = capsys.readouterr().out
+    assert "gates/video2" in printed and "total" in printed
+
+
+def test_missing_data_root_is_one_plain_sentence(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.delenv("DILONG_DATA_ROOT", raising=False)
+    assert main(["data", "summary", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dilong: error: no data root given") and "DILONG_DATA_ROOT" in err
+    assert main(["data", "summary", "--data-root", str(tmp_path / "nope"), "--quiet"]) == 2
+    assert "is not a directory" in capsys.readouterr().err
+
+
+def test_unknown_option_value_is_rejected() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "dilong_env.cli", "data", "summary", "--dataset", "kitti"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and "invalid choice: 'kitti'" in proc.stderr
