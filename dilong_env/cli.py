@@ -89,8 +89,14 @@ def format_eval_result(result: dict) -> str:
         return f"{mean:.3f} +- {std:.3f}"
 
     unit = result["unit"]
-    headers = ["predictor", f"ADE ({unit})", f"FDE ({unit})", f"KDE-NLL ({unit})",
-               f"miss rate (>{result['miss_threshold']:g} {unit})", "agents"]  # fmt: skip
+    headers = [
+        "predictor",
+        f"ADE ({unit})",
+        f"FDE ({unit})",
+        f"KDE-NLL ({unit})",
+        f"miss rate (>{result['miss_threshold']:g} {unit})",
+        "agents",
+    ]
     row = [
         result["predictor"],
         cell("ade"),

@@ -8,6 +8,7 @@ Scene ids carry their dataset: ``sdd:gates/video2``, ``ind:07``, ``eth-ucy:biwi_
 from __future__ import annotations
 
 import fnmatch
+import functools
 import logging
 from pathlib import Path
 
@@ -39,7 +40,9 @@ def _ind_folder(root: Path) -> Path:
     return _ind_module().resolve_ind_folder(require_folder(root, "ind"))
 
 
+@functools.lru_cache(maxsize=8)
 def _synthetic_scene(name: str) -> Scene:
+    """The embedded plaza by name; built once per process (it is deterministic)."""
     from predictors.data.synthetic import make_plaza_scene
 
     if name == "plaza":
@@ -121,6 +124,29 @@ def scene_input_files(scene_id: str, data_root: str | Path | None = None) -> lis
 
         return [eth_ucy.resolve_sgan_folder(root) / "all_data" / f"{name}.txt"]
     raise ValueError(f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected one of {DATASETS}")
+
+
+def check_scene(scene_id: str, data_root: str | Path | None = None) -> None:
+    """Raise a clear error now if ``scene_id`` cannot be loaded (unknown dataset, missing files)."""
+    dataset, sep, name = scene_id.partition(":")
+    if not sep or not name:
+        raise ValueError(
+            f"scene id {scene_id!r} must be '<dataset>:<name>', e.g. 'sdd:gates/video2', 'ind:07', "
+            "'synthetic:plaza'"
+        )
+    if dataset not in DATASETS or dataset == "sdd-processed":
+        raise ValueError(
+            f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected sdd, ind, eth-ucy, synthetic"
+        )
+    if dataset == "synthetic":
+        if name != "plaza" and not (name.startswith("plaza-") and name[6:].isdigit()):
+            raise DataNotFoundError(f"unknown synthetic scene {name!r}", ["plaza", "plaza-<seed>"])
+        return
+    files = scene_input_files(scene_id, data_root)
+    if not files or not all(f.is_file() for f in files):
+        raise DataNotFoundError(
+            f"scene {scene_id!r} is not under the data root", list_scenes(dataset, data_root)
+        )
 
 
 def load_scene_windows(

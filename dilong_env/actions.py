@@ -1,0 +1,99 @@
+"""Action types: how a normalised action in [-1, 1]^2 becomes the robot's velocity command.
+
+Both apply the configured speed and acceleration limits, so the physics only ever sees
+feasible commands. NaN or infinite actions are rejected, never passed on to pymunk.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+
+def _checked(action: np.ndarray) -> np.ndarray:
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (2,):
+        raise ValueError(f"action must have shape (2,), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action must be finite, got {a.tolist()}")
+    return np.clip(a, -1.0, 1.0)
+
+
+class HolonomicAction:
+    """(vx, vy) in [-1, 1]^2, scaled by ``max_speed`` (norm capped), world axes."""
+
+    def __init__(self, cfg: dict):
+        self.max_speed = float(cfg["max_speed"])
+        self.max_accel = float(cfg["max_acceleration"])
+
+    @property
+    def space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def command(
+        self, action: np.ndarray, velocity: np.ndarray, heading: float, dt: float
+    ) -> tuple[np.ndarray, float]:
+        """(new world velocity, new heading): heading follows the motion direction."""
+        target = _checked(action) * self.max_speed
+        speed = float(np.hypot(*target))
+        if speed > self.max_speed:
+            target *= self.max_speed / speed
+        dv = target - velocity
+        max_dv = self.max_accel * dt
+        norm = float(np.hypot(*dv))
+        if norm > max_dv:
+            dv *= max_dv / norm
+        v = velocity + dv
+        new_heading = float(np.arctan2(v[1], v[0])) if np.hypot(*v) > 1e-3 else heading
+        return v, new_heading
+
+    def scripted(self, direction: np.ndarray, speed: float, heading: float) -> np.ndarray:
+        """The action that asks for ``speed`` m/s along the world ``direction``."""
+        d = np.asarray(direction, dtype=np.float64)
+        n = float(np.hypot(*d))
+        if n < 1e-9:
+            return np.zeros(2, np.float32)
+        return (d / n * min(speed, self.max_speed) / self.max_speed).astype(np.float32)
+
+
+class UnicycleAction:
+    """(v, omega) in [-1, 1]^2: forward speed x ``max_speed``, turn rate x ``max_angular_speed``."""
+
+    def __init__(self, cfg: dict):
+        self.max_speed = float(cfg["max_speed"])
+        self.max_accel = float(cfg["max_acceleration"])
+        self.max_omega = float(cfg["max_angular_speed"])
+        self.allow_reverse = bool(cfg["allow_reverse"])
+
+    @property
+    def space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def command(
+        self, action: np.ndarray, velocity: np.ndarray, heading: float, dt: float
+    ) -> tuple[np.ndarray, float]:
+        a = _checked(action)
+        current = float(np.dot(velocity, [np.cos(heading), np.sin(heading)]))
+        low = -self.max_speed if self.allow_reverse else 0.0
+        target = float(np.clip(a[0] * self.max_speed, low, self.max_speed))
+        v = current + float(np.clip(target - current, -self.max_accel * dt, self.max_accel * dt))
+        new_heading = float((heading + a[1] * self.max_omega * dt + np.pi) % (2 * np.pi) - np.pi)
+        return v * np.array([np.cos(new_heading), np.sin(new_heading)]), new_heading
+
+    def scripted(self, direction: np.ndarray, speed: float, heading: float) -> np.ndarray:
+        """Turn toward ``direction`` (proportional, saturated) and drive at ``speed`` when roughly aligned."""
+        d = np.asarray(direction, dtype=np.float64)
+        if float(np.hypot(*d)) < 1e-9:
+            return np.zeros(2, np.float32)
+        err = float((np.arctan2(d[1], d[0]) - heading + np.pi) % (2 * np.pi) - np.pi)
+        omega = np.clip(err / (self.max_omega * 0.5), -1.0, 1.0)
+        forward = min(speed, self.max_speed) / self.max_speed * max(0.0, np.cos(err))
+        return np.array([forward, omega], np.float32)
+
+
+def make_action_type(cfg: dict) -> HolonomicAction | UnicycleAction:
+    if cfg["type"] == "holonomic":
+        return HolonomicAction(cfg)
+    if cfg["type"] == "unicycle":
+        return UnicycleAction(cfg)
+    raise ValueError(f"unknown action type {cfg['type']!r}; expected 'holonomic' or 'unicycle'")

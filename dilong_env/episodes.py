@@ -1,0 +1,188 @@
+"""Episodes: where and when the robot starts, where it must go, and versioned manifests of them.
+
+Default protocol (as SocNavBench does with real data): the robot takes the place of one recorded
+pedestrian, with that pedestrian's start time, start position and final position as its goal;
+the pedestrian is removed from the replay. The alternative ``random`` protocol draws start and
+goal in the walkable area. A manifest is a JSON file that `reset(options={"episode": ...})`
+replays exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from predictors.atomic import atomic_write_json
+from predictors.data.scene import PEDESTRIAN
+
+MANIFEST_VERSION = 1
+MANIFEST_FORMAT = "dilong-crowd/episodes"
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One navigation task. Positions in metres (scene frame), times in seconds of the recording."""
+
+    scene: str
+    start_time: float
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    time_limit: float  # s after start_time
+    replaced_agent: int | None = None  # source track id of the pedestrian the robot replaces
+    seed: int | None = None  # seed the episode was drawn with (provenance)
+    protocol: str = "replace"
+
+    def __post_init__(self) -> None:
+        values = [self.start_time, *self.start, *self.goal, self.time_limit]
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+            raise ValueError(f"episode of {self.scene!r} has non-finite times or positions: {self}")
+        if self.time_limit <= 0:
+            raise ValueError(f"episode of {self.scene!r}: time_limit must be positive, got {self.time_limit}")
+        if self.protocol not in ("replace", "random"):
+            raise ValueError(f"episode protocol must be 'replace' or 'random', got {self.protocol!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["start"], d["goal"] = list(self.start), list(self.goal)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "episode") -> Episode:
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(data) - known)
+        missing = sorted({"scene", "start_time", "start", "goal", "time_limit"} - set(data))
+        if unknown or missing:
+            raise ValueError(
+                f"{where}: unknown keys {unknown}, missing keys {missing}; expected {sorted(known)}"
+            )
+        try:
+            return cls(
+                scene=str(data["scene"]),
+                start_time=float(data["start_time"]),
+                start=(float(data["start"][0]), float(data["start"][1])),
+                goal=(float(data["goal"][0]), float(data["goal"][1])),
+                time_limit=float(data["time_limit"]),
+                replaced_agent=None if data.get("replaced_agent") is None else int(data["replaced_agent"]),
+                seed=None if data.get("seed") is None else int(data["seed"]),
+                protocol=str(data.get("protocol", "replace")),
+            )
+        except (TypeError, IndexError, ValueError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+
+def sample_replace_episode(
+    replay, scene_id: str, rng: np.random.Generator, episode_cfg: dict, seed: int | None = None
+) -> Episode:
+    """The robot replaces a pedestrian drawn uniformly among long enough tracks."""
+    spans = replay.spans
+    labels = np.asarray(replay.labels)
+    candidates = []
+    starts, goals = [], []
+    for i in np.flatnonzero(labels == PEDESTRIAN):
+        t0, t1 = float(spans[i, 0]), float(spans[i, 1])
+        if t1 - t0 < episode_cfg["min_track_duration"]:
+            continue
+        pos, valid = replay.positions_at(np.array([i]), np.array([t0, t1]))
+        if not valid.all() or np.linalg.norm(pos[0, 1] - pos[0, 0]) < episode_cfg["min_displacement"]:
+            continue
+        candidates.append(i)
+        starts.append(pos[0, 0])
+        goals.append(pos[0, 1])
+    if not candidates:
+        raise ValueError(
+            f"scene {scene_id!r} has no pedestrian track of at least {episode_cfg['min_track_duration']} s "
+            f"and {episode_cfg['min_displacement']} m for the robot to replace; lower "
+            "episode.min_track_duration "
+            "or episode.min_displacement, or use episode.protocol='random'"
+        )
+    k = int(rng.integers(len(candidates)))
+    i = candidates[k]
+    t0, t1 = float(spans[i, 0]), float(spans[i, 1])
+    limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0))
+    return Episode(
+        scene=scene_id,
+        start_time=t0,
+        start=(float(starts[k][0]), float(starts[k][1])),
+        goal=(float(goals[k][0]), float(goals[k][1])),
+        time_limit=float(limit),
+        replaced_agent=int(replay.agent_ids[i]),
+        seed=seed,
+        protocol="replace",
+    )
+
+
+def sample_random_episode(
+    scene_id: str,
+    free_space: np.ndarray,
+    meters_per_pixel: float,
+    time_range: tuple[float, float],
+    rng: np.random.Generator,
+    episode_cfg: dict,
+    preferred_speed: float,
+    seed: int | None = None,
+    tries: int = 200,
+) -> Episode:
+    """Start and goal drawn in ``free_space`` (H, W bool: walkable with clearance), at least min apart."""
+    rows, cols = np.nonzero(free_space)
+    if rows.size < 2:
+        raise ValueError(f"scene {scene_id!r} has no free space for random episodes")
+    for _ in range(tries):
+        a, b = rng.integers(rows.size, size=2)
+        start = np.array([cols[a] + 0.5, rows[a] + 0.5]) * meters_per_pixel
+        goal = np.array([cols[b] + 0.5, rows[b] + 0.5]) * meters_per_pixel
+        dist = float(np.linalg.norm(goal - start))
+        if dist >= episode_cfg["min_displacement"]:
+            break
+    else:
+        raise ValueError(
+            f"scene {scene_id!r}: no start/goal pair {episode_cfg['min_displacement']} m apart found"
+        )
+    t0 = float(rng.uniform(*time_range))
+    limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * dist / preferred_speed)
+    return Episode(
+        scene=scene_id,
+        start_time=t0,
+        start=(float(start[0]), float(start[1])),
+        goal=(float(goal[0]), float(goal[1])),
+        time_limit=float(limit),
+        replaced_agent=None,
+        seed=seed,
+        protocol="random",
+    )
+
+
+def write_manifest(path: str | Path, episodes: list[Episode], meta: dict | None = None) -> Path:
+    """Write a versioned episode manifest atomically."""
+    doc = {
+        "format": MANIFEST_FORMAT,
+        "version": MANIFEST_VERSION,
+        "meta": meta or {},
+        "episodes": [e.to_dict() for e in episodes],
+    }
+    return atomic_write_json(path, doc)
+
+
+def read_manifest(path: str | Path) -> list[Episode]:
+    """Episodes of a manifest; clear errors for a wrong format, version or entry."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"episode manifest {path} does not exist")
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT:
+        raise ValueError(f"{path}: not a DiLong-Crowd episode manifest (expected format {MANIFEST_FORMAT!r})")
+    if doc.get("version") != MANIFEST_VERSION:
+        raise ValueError(
+            f"{path}: manifest version {doc.get('version')!r}, this version reads {MANIFEST_VERSION}"
+        )
+    entries = doc.get("episodes")
+    if not isinstance(entries, list) or not entries:
+        raise ValueError(f"{path}: 'episodes' must be a non-empty list")
+    return [Episode.from_dict(e, where=f"{path}: episode {i}") for i, e in enumerate(entries)]

@@ -1,0 +1,162 @@
+"""Observation types, chosen by ``config["observation"]["type"]``; flat Dicts of Boxes for SB3.
+
+``forecast`` (default) keys, all float32, metres and m/s. SB3 accepts only flat vectors (or
+images) in a Dict space, so every key is 1-D; the logical shape below is recovered with
+``obs[key].reshape(observation_shapes(config)[key])`` (C-order):
+
+- ``robot`` (7,): goal offset (x, y), goal distance, velocity (x, y), cos and sin of the heading;
+- ``agents`` (N, 4 + C): per observed agent, offset (x, y) from the robot, velocity (x, y) and a
+  one-hot of its class (C = 6: Pedestrian, Biker, Skater, Cart, Car, Bus);
+- ``agents_mask`` (N,): 1 for a real agent, 0 for padding (padded rows are all zero);
+- ``forecast`` (N, S, H, 2): S forecast samples of H future positions of each observed agent,
+  as offsets from the robot's current position;
+- ``forecast_weights`` (N, S): sample weights (uniform when the predictor gives none).
+
+The N nearest agents within ``max_distance`` are observed, nearest first. With ``frame:
+"robot"`` every vector is rotated into the robot's heading frame (x forward, y to the right in
+the y-down world); with ``"world"`` the axes are the scene's. ``kinematics`` is the same without
+the two forecast keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+
+from predictors.data.scene import AGENT_CLASSES
+
+POSITION_BOUND = 500.0  # m; every offset is clipped to this so observations stay in the space
+SPEED_BOUND = 50.0  # m/s
+N_CLASSES = len(AGENT_CLASSES)
+
+
+@dataclass
+class ObservationInputs:
+    """What an observation type needs at one step (world frame, metres)."""
+
+    robot_position: np.ndarray  # (2,)
+    robot_velocity: np.ndarray  # (2,)
+    robot_heading: float
+    goal: np.ndarray  # (2,)
+    agent_positions: np.ndarray  # (n, 2), n <= N, nearest first
+    agent_velocities: np.ndarray  # (n, 2)
+    agent_classes: np.ndarray  # (n,) int index into AGENT_CLASSES
+    forecasts: np.ndarray | None  # (n, S, H, 2) absolute positions
+    forecast_weights: np.ndarray | None  # (n, S)
+
+
+class KinematicsObservation:
+    """Robot state and the N nearest agents, without forecasts."""
+
+    def __init__(self, cfg: dict):
+        self.n_agents = int(cfg["n_agents"])
+        self.frame = cfg["frame"]
+
+    def _rotation(self, heading: float) -> np.ndarray:
+        if self.frame == "world":
+            return np.eye(2)
+        c, s = np.cos(heading), np.sin(heading)
+        return np.array([[c, s], [-s, c]])  # world -> robot frame (row vectors: v @ R.T)
+
+    def space_dict(self) -> dict[str, spaces.Box]:
+        n = self.n_agents
+        robot_high = np.array(
+            [POSITION_BOUND, POSITION_BOUND, POSITION_BOUND, SPEED_BOUND, SPEED_BOUND, 1, 1], np.float32
+        )
+        robot_low = -robot_high.copy()
+        robot_low[2] = 0.0
+        agent_high = np.concatenate([[POSITION_BOUND] * 2, [SPEED_BOUND] * 2, np.ones(N_CLASSES)]).astype(
+            np.float32
+        )
+        agent_low = np.concatenate([-agent_high[:4], np.zeros(N_CLASSES)]).astype(np.float32)
+        return {
+            "robot": spaces.Box(robot_low, robot_high, dtype=np.float32),
+            "agents": spaces.Box(np.tile(agent_low, (n, 1)), np.tile(agent_high, (n, 1)), dtype=np.float32),
+            "agents_mask": spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32),
+        }
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """Logical (unflattened) shape of each key."""
+        return {k: b.shape for k, b in self.space_dict().items()}
+
+    @property
+    def space(self) -> spaces.Dict:
+        flat = {}
+        for key, box in self.space_dict().items():
+            flat[key] = spaces.Box(box.low.reshape(-1), box.high.reshape(-1), dtype=np.float32)
+        return spaces.Dict(flat)
+
+    def build(self, x: ObservationInputs) -> dict[str, np.ndarray]:
+        """The observation (flat arrays, see the module docstring)."""
+        return {k: v.reshape(-1) for k, v in self._build(x).items()}
+
+    def _build(self, x: ObservationInputs) -> dict[str, np.ndarray]:
+        rot = self._rotation(x.robot_heading)
+        goal = (x.goal - x.robot_position) @ rot.T
+        vel = x.robot_velocity @ rot.T
+        heading = x.robot_heading if self.frame == "world" else 0.0
+        robot = np.array(
+            [goal[0], goal[1], np.hypot(*goal), vel[0], vel[1], np.cos(heading), np.sin(heading)]
+        )
+        robot[:3] = np.clip(robot[:3], -POSITION_BOUND, POSITION_BOUND)
+        robot[3:5] = np.clip(robot[3:5], -SPEED_BOUND, SPEED_BOUND)
+        n = len(x.agent_positions)
+        agents = np.zeros((self.n_agents, 4 + N_CLASSES), np.float32)
+        mask = np.zeros(self.n_agents, np.float32)
+        if n:
+            agents[:n, 0:2] = np.clip(
+                (x.agent_positions - x.robot_position) @ rot.T, -POSITION_BOUND, POSITION_BOUND
+            )
+            agents[:n, 2:4] = np.clip(x.agent_velocities @ rot.T, -SPEED_BOUND, SPEED_BOUND)
+            agents[np.arange(n), 4 + x.agent_classes] = 1.0
+            mask[:n] = 1.0
+        return {"robot": robot.astype(np.float32), "agents": agents, "agents_mask": mask}
+
+
+class ForecastObservation(KinematicsObservation):
+    """Kinematics plus S forecast samples of H steps for each observed agent."""
+
+    def __init__(self, cfg: dict):
+        super().__init__(cfg)
+        self.samples = int(cfg["samples"])
+        self.horizon = int(cfg["horizon_steps"])
+
+    def space_dict(self) -> dict[str, spaces.Box]:
+        out = super().space_dict()
+        n, s, h = self.n_agents, self.samples, self.horizon
+        out["forecast"] = spaces.Box(-POSITION_BOUND, POSITION_BOUND, shape=(n, s, h, 2), dtype=np.float32)
+        out["forecast_weights"] = spaces.Box(0.0, 1.0, shape=(n, s), dtype=np.float32)
+        return out
+
+    def _build(self, x: ObservationInputs) -> dict[str, np.ndarray]:
+        out = super()._build(x)
+        fc = np.zeros((self.n_agents, self.samples, self.horizon, 2), np.float32)
+        w = np.zeros((self.n_agents, self.samples), np.float32)
+        n = len(x.agent_positions)
+        if n and x.forecasts is not None:
+            rot = self._rotation(x.robot_heading)
+            rel = (x.forecasts[:, : self.samples, : self.horizon] - x.robot_position) @ rot.T
+            fc[:n] = np.clip(rel, -POSITION_BOUND, POSITION_BOUND)
+            if x.forecast_weights is not None:
+                ws = x.forecast_weights[:, : self.samples]
+                w[:n] = ws / np.maximum(ws.sum(axis=1, keepdims=True), 1e-12)
+            else:
+                w[:n] = 1.0 / self.samples
+        out["forecast"] = fc
+        out["forecast_weights"] = w
+        return out
+
+
+def observation_shapes(observation_cfg: dict) -> dict[str, tuple[int, ...]]:
+    """Logical shapes of the observation keys for an ``observation`` config section."""
+    return make_observation_type(observation_cfg).shapes()
+
+
+def make_observation_type(cfg: dict) -> KinematicsObservation:
+    if cfg["type"] == "forecast":
+        return ForecastObservation(cfg)
+    if cfg["type"] == "kinematics":
+        return KinematicsObservation(cfg)
+    raise ValueError(f"unknown observation type {cfg['type']!r}; expected 'forecast' or 'kinematics'")

@@ -1,0 +1,244 @@
+"""DiLongCrowd-v0: registration, API checks, determinism, replay fidelity, collisions, reactive mode."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dilong_env
+from dilong_env.config import ConfigError
+from dilong_env.env import DiLongCrowdEnv
+from dilong_env.episodes import Episode, read_manifest, write_manifest
+
+FAST = {"forecast": {"cache": False}}
+
+
+@pytest.fixture(scope="module")
+def plaza_env() -> DiLongCrowdEnv:
+    return DiLongCrowdEnv(config=FAST)
+
+
+def test_registration_is_idempotent_and_string_entry_point() -> None:
+    import importlib
+
+    importlib.reload(dilong_env)
+    spec = gym.spec("DiLongCrowd-v0")
+    assert spec.entry_point == "dilong_env.env:DiLongCrowdEnv"
+    env = gym.make("dilong_env:DiLongCrowd-v0", config=FAST)
+    assert isinstance(env.unwrapped, DiLongCrowdEnv)
+    env.close()
+
+
+def test_gymnasium_and_sb3_check_env_pass_without_warnings() -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(DiLongCrowdEnv(config=FAST), skip_render_check=True)
+        sb3_check_env(DiLongCrowdEnv(config=FAST), warn=True)
+
+
+def test_check_env_on_sdd_scene(data_root: Path, tmp_path: Path) -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    cfg = {"scene": "sdd:hyang/video8", "data_root": str(data_root), "forecast": {"cache_dir": str(tmp_path)}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(DiLongCrowdEnv(config=cfg), skip_render_check=True)
+        sb3_check_env(DiLongCrowdEnv(config=cfg), warn=True)
+
+
+def _rollout(env: DiLongCrowdEnv, seed: int, steps: int) -> list:
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        out.append((obs, r, term, trunc, {k: v for k, v in info.items() if k != "contacts"}))
+        if term or trunc:
+            obs, info = env.reset()
+            out.append(obs)
+    return out
+
+
+def _assert_same(a, b) -> None:
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            _assert_same(a[k], b[k])
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _assert_same(x, y)
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b)
+    else:
+        assert a == b
+
+
+@pytest.mark.parametrize("predictor", ["cv-sampled", "oracle"])
+def test_same_seed_same_200_step_rollout(predictor: str, tmp_path: Path) -> None:
+    cfg = {
+        "predictor": predictor,
+        "episode": {"terminate_on_collision": False},
+        "forecast": {"cache_dir": str(tmp_path)},
+    }
+    a = _rollout(DiLongCrowdEnv(config=cfg), seed=3, steps=200)
+    b = _rollout(DiLongCrowdEnv(config=cfg), seed=3, steps=200)
+    _assert_same(a, b)
+    c = _rollout(DiLongCrowdEnv(config=cfg), seed=4, steps=5)
+    assert not np.array_equal(a[0]["robot"], c[0]["robot"])
+
+
+def test_replay_fidelity_in_env(data_root: Path, tmp_path: Path) -> None:
+    # 30 fps video, 5 Hz policy: every step lands on a recorded frame
+    env = DiLongCrowdEnv(
+        config={
+            "scene": "sdd:gates/video2",
+            "data_root": str(data_root),
+            "predictor": "none",
+            "observation": {"type": "kinematics"},
+            "episode": {"terminate_on_collision": False},
+        }
+    )
+    env.reset(seed=1)
+    scene = env._a.scene
+    by_id = {t.agent_id: t for t in scene.tracks}
+    for _ in range(50):
+        env.step(np.zeros(2, np.float32))
+        frame = round(env.t * scene.fps)
+        assert abs(env.t * scene.fps - frame) < 1e-6
+        idx, pos, _ = env._agents
+        ids = env._a.replay.agent_ids[idx]
+        for agent_id, p in zip(ids, pos, strict=True):
+            track = by_id[int(agent_id)]
+            row = np.flatnonzero(track.frames == frame)
+            assert row.size == 1
+            np.testing.assert_allclose(p, track.positions[row[0]], atol=1e-6)
+        assert env.episode.replaced_agent not in set(ids.tolist())
+        # the pymunk bodies sit exactly where the recording says
+        np.testing.assert_allclose(env._a.world.agent_positions(ids), pos, atol=1e-6)
+
+
+def test_constructed_collision_is_reported_with_impulse(plaza_env: DiLongCrowdEnv) -> None:
+    env = plaza_env
+    env.reset(seed=0)
+    _, pos, vel = env._agents
+    target = pos[int(np.argmin(np.linalg.norm(vel, axis=1)))]
+    start = target + np.array([-2.0, 0.0])
+    episode = Episode(
+        scene=env.episode.scene,
+        start_time=env.t,
+        start=tuple(start),
+        goal=tuple(target + np.array([5.0, 0.0])),
+        time_limit=20.0,
+    )
+    env.reset(options={"episode": episode})
+    info = {}
+    for _ in range(40):
+        target_now = env._agents[1][np.argmin(np.linalg.norm(env._agents[1] - env._robot_pos, axis=1))]
+        direction = target_now - env._robot_pos
+        _, _, term, trunc, info = env.step(env.action_type.scripted(direction, 1.5, env._heading))
+        if term or trunc:
+            break
+    assert info["collision"] and term
+    contact = info["contacts"][0]
+    assert contact["kind"] in {"pedestrian", "agent", "obstacle"}
+    assert contact["impulse"] > 0 and contact["relative_speed"] > 0
+    assert info["rewards"]["collision"] == env.config["reward"]["collision"]
+
+
+def test_reactive_pedestrians_deviate_and_report_perturbation() -> None:
+    env = DiLongCrowdEnv(
+        config={
+            "mode": "reactive",
+            "episode": {"terminate_on_collision": False},
+            "reactive": {"trigger_distance": 3.0, "release_distance": 4.0},
+        }
+    )
+    env.reset(seed=2)
+    perturbations = []
+    for seed in range(3):
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            # stand still in the middle of everyone's way: walkers must go around
+            _, _, term, trunc, info = env.step(np.zeros(2, np.float32))
+            done = term or trunc
+        perturbations.append(info["perturbation"])
+    assert all(
+        {"mean_displacement_m", "max_displacement_m", "extra_time_s", "n_perturbed"} <= set(p)
+        for p in perturbations
+    )
+    assert sum(p["n_perturbed"] for p in perturbations) > 0
+
+
+def test_observations_stay_in_space_over_random_steps(data_root: Path, tmp_path: Path) -> None:
+    scenes = ["synthetic:plaza", "sdd:hyang/video8", "sdd:nexus/video3"]
+    env = DiLongCrowdEnv(
+        config={
+            "scene": scenes,
+            "data_root": str(data_root),
+            "predictor": "cv",
+            "forecast": {"cache_dir": str(tmp_path)},
+        }
+    )
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(10_000):
+        assert env.observation_space.contains(obs)
+        obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        seen.add(info["scene"])
+        if term or trunc:
+            obs, _ = env.reset()
+    assert len(seen) >= 2
+
+
+def test_manifest_round_trip_replays_the_episode(plaza_env: DiLongCrowdEnv, tmp_path: Path) -> None:
+    env = plaza_env
+    rng = np.random.default_rng(5)
+    episodes = [env.sample_episode(rng) for _ in range(3)]
+    path = write_manifest(tmp_path / "episodes.json", episodes)
+    back = read_manifest(path)
+    assert back == episodes
+    obs_a, _ = env.reset(seed=9, options={"episode": back[1]})
+    obs_b, _ = env.reset(seed=9, options={"episode": back[1].to_dict()})
+    _assert_same(obs_a, obs_b)
+    assert env.episode == episodes[1]
+
+
+def test_bad_config_and_actions_are_rejected(plaza_env: DiLongCrowdEnv) -> None:
+    with pytest.raises(ConfigError, match="unknown config key 'speed'"):
+        DiLongCrowdEnv(config={"speed": 3})
+    with pytest.raises(ConfigError, match=r"'action.max_speed' must be positive"):
+        DiLongCrowdEnv(config={"action": {"max_speed": -1.0}})
+    with pytest.raises(ConfigError, match=r"'mode' must be one of"):
+        DiLongCrowdEnv(config={"mode": "chaos"})
+    with pytest.raises(ConfigError, match=r"unknown config key 'action.vmax'"):
+        DiLongCrowdEnv(config={"action": {"vmax": 1}})
+    with pytest.raises(ValueError, match=r"unknown dataset 'kitti'"):
+        DiLongCrowdEnv(config={"scene": "kitti:0001"})
+    env = plaza_env
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(np.array([np.nan, 0.0], np.float32))
+    with pytest.raises(ValueError, match=r"action must have shape \(2,\)"):
+        env.step(np.zeros(3, np.float32))
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"scenario": 1})
+
+
+def test_reset_config_override_and_unicycle() -> None:
+    env = DiLongCrowdEnv(config={**FAST, "predictor": "none", "observation": {"type": "kinematics"}})
+    obs, _ = env.reset(seed=0, options={"config": {"action": {"type": "unicycle"}}})
+    assert "forecast" not in obs and env.config["action"]["type"] == "unicycle"
+    heading0 = env._heading
+    env.step(np.array([0.5, 1.0], np.float32))
+    assert env._heading != heading0
