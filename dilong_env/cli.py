@@ -120,6 +120,67 @@ def format_eval_result(result: dict) -> str:
     return "\n".join([title, format_table(headers, [row]), *notes])
 
 
+# --------------------------------------------------------------------------- env
+def _env_config(args: argparse.Namespace, **extra) -> dict:
+    config = {"scene": args.scene, "data_root": args.data_root, **extra}
+    if getattr(args, "predictor", None):
+        config["predictor"] = args.predictor
+    if getattr(args, "mode", None):
+        config["mode"] = args.mode
+    if getattr(args, "protocol", None):
+        config["episode"] = {"protocol": args.protocol}
+    return config
+
+
+def cmd_env_episodes(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import numpy as np
+
+    from dilong_env.env import DiLongCrowdEnv
+    from dilong_env.episodes import write_manifest
+
+    env = DiLongCrowdEnv(config=_env_config(args, predictor="none", observation={"type": "kinematics"}))
+    env.reset(seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+    episodes = [dataclasses.replace(env.sample_episode(rng), seed=args.seed) for _ in range(args.n)]
+    write_manifest(args.out, episodes, meta={"scene": args.scene, "seed": args.seed, "n": args.n,
+                                             "protocol": env.config["episode"]["protocol"]})  # fmt: skip
+    rows = [
+        [i, e.scene, f"{e.start_time:.1f}", f"{e.time_limit:.1f}", e.replaced_agent]
+        for i, e in enumerate(episodes)
+    ]
+    print(format_table(["#", "scene", "start (s)", "limit (s)", "replaced agent"], rows[:20]))
+    if len(rows) > 20:
+        print(f"... {len(rows) - 20} more")
+    print(f"wrote {len(episodes)} episodes to {args.out}")
+    return 0
+
+
+def cmd_env_video(args: argparse.Namespace) -> int:
+    from dilong_env.env import DiLongCrowdEnv
+    from dilong_env.episodes import read_manifest
+    from dilong_env.recording import record_episode
+
+    env = DiLongCrowdEnv(config=_env_config(args), render_mode="rgb_array")
+    episode = read_manifest(args.episodes)[args.index] if args.episodes else None
+    summary = record_episode(env, args.out, policy=args.policy, seed=args.seed, episode=episode,
+                             max_steps=args.max_steps, still=args.png)  # fmt: skip
+    keys = [
+        "success",
+        "collision",
+        "timeout",
+        "time",
+        "path_length",
+        "min_distance",
+        "personal_share",
+        "frames",
+    ]
+    print(format_table(["", "value"], [[k, summary.get(k)] for k in keys]))
+    print(f"wrote {summary['path']}" + (f" and {args.png}" if args.png else ""))
+    return 0
+
+
 # --------------------------------------------------------------------------- demo
 def cmd_demo(args: argparse.Namespace) -> int:
     from predictors.data.summary import scene_summary
@@ -192,6 +253,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, help="also write the result record to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predict_eval)
+
+    envp = sub.add_parser("env", help="the DiLongCrowd-v0 environment").add_subparsers(
+        dest="action", required=True
+    )
+    p = envp.add_parser(
+        "episodes", help="write a versioned manifest of episodes that reset() replays exactly"
+    )
+    p.add_argument(
+        "--scene", default="synthetic:plaza", help="scene id, glob or comma-free id (default: plaza)"
+    )
+    _add_data_root(p)
+    p.add_argument("--n", type=int, default=20, help="number of episodes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--protocol", choices=["replace", "random"], default=None, help="default: replace")
+    p.add_argument("--out", type=Path, required=True, help="manifest JSON to write")
+    p.set_defaults(func=cmd_env_episodes)
+    p = envp.add_parser("video", help="record one episode with a scripted policy as an .mp4")
+    p.add_argument("--scene", default="synthetic:plaza")
+    _add_data_root(p)
+    p.add_argument("--predictor", default=None, help="none, cv, cv-sampled, linear, oracle (default: cv)")
+    p.add_argument("--mode", choices=["replay", "reactive"], default=None)
+    p.add_argument("--policy", choices=["goal", "random"], default="goal")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=Path, default=None, help="take the episode from this manifest")
+    p.add_argument("--index", type=int, default=0, help="which episode of --episodes")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--out", type=Path, required=True, help="video file (.mp4)")
+    p.add_argument("--png", type=Path, default=None, help="also save the middle frame as a PNG")
+    p.set_defaults(func=cmd_env_video)
 
     p = sub.add_parser("demo", help="the main job on the embedded scene (no data needed)")
     p.add_argument("--seed", type=int, default=0, help="seed of the embedded scene")

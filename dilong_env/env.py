@@ -9,6 +9,8 @@ it is drawn (`rendering`). Configuration follows highway-env: `default_config()`
 from __future__ import annotations
 
 import copy
+import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -70,6 +72,8 @@ class DiLongCrowdEnv(gym.Env):
         self._assets: dict[str, SceneAssets] = {}
         self._apply_config(merge_config(self.default_config(), config))
         self._episode: Episode | None = None
+        #: Set to a dict to accumulate seconds per step phase (benchmarks/env_throughput.py does).
+        self.timings: dict[str, float] | None = None
 
     # ----------------------------------------------------------------- configuration
     @classmethod
@@ -235,13 +239,18 @@ class DiLongCrowdEnv(gym.Env):
         self._forecast_k: int | None = None
         self._forecast: ForecastSet | None = None
         self._forecast_lookup = np.full(len(replay.agent_ids), -1, np.int64)
+        self._lut = np.full(len(replay.agent_ids), -1, np.int64)  # scratch index map, kept all -1
         n_steps = int(np.ceil(episode.time_limit / self.dt)) + 2
         self._log = np.zeros((n_steps, len(replay.agent_ids), 2))
         self._log_valid = np.zeros((n_steps, len(replay.agent_ids)), bool)
         self._step_count = 0
+        self._dist_cache_step = -1
         self._agents = self._agent_state(self.t)
         self._record_positions()
         self._update_forecast()
+
+    def _clock(self) -> float:
+        return time.perf_counter() if self.timings is not None else 0.0
 
     def _agent_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._crowd is not None:
@@ -289,22 +298,29 @@ class DiLongCrowdEnv(gym.Env):
     def _forecasts_for(
         self, idx: np.ndarray, pos: np.ndarray, vel: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(n, S, K_f, 2) absolute forecasts and (n, S) weights of the given agents."""
+        """(n, S_obs, H, 2) absolute forecasts and (n, S_obs) weights of the given agents."""
         fs = self._forecast
-        s, k_f = self.config["forecast"]["samples"], self.predictor.pred_len
+        s, h = self.config["observation"]["samples"], self.config["observation"]["horizon_steps"]
         rows = self._forecast_lookup[idx]
-        out = np.empty((len(idx), s, k_f, 2), np.float32)
-        weights = np.full((len(idx), s), 1.0 / s, np.float32)
         have = rows >= 0
+        if have.all():
+            out = fs.samples[rows, :s, :h]
+            weights = (
+                fs.weights[rows, :s]
+                if fs.weights is not None
+                else np.full((len(idx), s), 1.0 / s, np.float32)
+            )
+            return out, weights
+        out = np.empty((len(idx), s, h, 2), np.float32)
+        weights = np.full((len(idx), s), 1.0 / s, np.float32)
         if have.any():
-            out[have] = fs.samples[rows[have]]
+            out[have] = fs.samples[rows[have], :s, :h]
             if fs.weights is not None:
-                weights[have] = fs.weights[rows[have]]
-        if (~have).any():
-            # agents that appeared since the last forecast: constant velocity from now (documented fallback)
-            steps = np.arange(1, k_f + 1) / self.predictor.fps
-            cv = pos[~have, None, :] + vel[~have, None, :] * steps[None, :, None]
-            out[~have] = cv[:, None]
+                weights[have] = fs.weights[rows[have], :s]
+        # agents that appeared since the last forecast: constant velocity from now (documented fallback)
+        steps = np.arange(1, h + 1) / self.predictor.fps
+        cv = pos[~have, None, :] + vel[~have, None, :] * steps[None, :, None]
+        out[~have] = cv[:, None]
         return out, weights
 
     # ----------------------------------------------------------------- step
@@ -314,21 +330,33 @@ class DiLongCrowdEnv(gym.Env):
         if self._done:
             raise RuntimeError("the episode has ended: call reset() before step()")
         a = self._a
+        clock = self._clock
+        t_begin = clock()
         cmd_vel, heading = self.action_type.command(action, self._robot_vel, self._heading, self.dt)
         idx0, pos0, vel0 = self._agents
         t1 = self.t + self.dt
         body_idx, body_pos, body_vel = idx0, pos0, vel0
         if self._crowd is None:
             idx1, pos1, vel1 = a.replay.state(t1, exclude=self._exclude)
-            body_vel = _bridge_velocities(idx0, pos0, vel0, idx1, pos1, self.dt)
+            lut = self._lut
+            lut[idx1] = np.arange(len(idx1))
+            nxt = lut[idx0]
+            lut[idx1] = -1
+            body_vel = vel0.copy()
+            ok = nxt >= 0
+            body_vel[ok] = (pos1[nxt[ok]] - pos0[ok]) / self.dt
             # agents that appear during this step stand at their first position from its start on
-            new = ~np.isin(idx1, idx0)
+            lut[idx0] = 0
+            new = lut[idx1] < 0
+            lut[idx0] = -1
             if new.any():
                 body_idx = np.concatenate([idx0, idx1[new]])
                 body_pos = np.concatenate([pos0, pos1[new]])
                 body_vel = np.concatenate([body_vel, np.zeros((int(new.sum()), 2))])
+        t_replay = clock()
         a.world.set_agents(a.replay.agent_ids[body_idx], body_pos, body_vel, a.replay.labels[body_idx])
         contacts = a.world.step(self.dt, cmd_vel, heading=heading, substeps=self.substeps)
+        t_physics = clock()
         self._heading = heading
         robot_prev = self._robot_pos
         self._robot_pos = np.asarray(a.world.robot_position, np.float64).copy()
@@ -342,7 +370,9 @@ class DiLongCrowdEnv(gym.Env):
         self._step_count += 1
         self._record_positions()
         self._robot_path.append(self._robot_pos.copy())
+        t_crowd = clock()
         self._update_forecast()
+        t_forecast = clock()
 
         first_collision = False
         for c in contacts:
@@ -353,7 +383,7 @@ class DiLongCrowdEnv(gym.Env):
                 self._collided = True
         ped_dist, ped_surface = self._nearest_pedestrian()
         self._stats.update(self._robot_pos, self._robot_vel, ped_dist)
-        goal_dist = float(np.linalg.norm(self._goal - self._robot_pos))
+        goal_dist = math.hypot(*(self._goal - self._robot_pos))
         reached = goal_dist < self.config["episode"]["goal_radius"]
         intrusions = self._expected_intrusions()
         rewards = reward_components(
@@ -374,18 +404,39 @@ class DiLongCrowdEnv(gym.Env):
             info.update(self._stats.summary(success=reached, collision=self._collided, timeout=truncated))
             if self._crowd is not None:
                 info["perturbation"] = self._crowd.perturbation()
-        return self._observe(), float(sum(rewards.values())), bool(terminated), bool(truncated), info
+        t_scoring = clock()
+        obs = self._observe()
+        if self.timings is not None:
+            t_end = clock()
+            for key, dt in (
+                ("replay", t_replay - t_begin),
+                ("physics", t_physics - t_replay),
+                ("reactive_and_logging", t_crowd - t_physics),
+                ("forecasting", t_forecast - t_crowd),
+                ("rewards_and_stats", t_scoring - t_forecast),
+                ("observation", t_end - t_scoring),
+            ):
+                self.timings[key] = self.timings.get(key, 0.0) + dt
+        return obs, float(sum(rewards.values())), bool(terminated), bool(truncated), info
 
     def _nearest_pedestrian(self) -> tuple[float, float]:
         """(centre distance, surface distance) from the robot to the nearest pedestrian; inf if none."""
-        idx, pos, _ = self._agents
+        idx = self._agents[0]
         peds = self._a.is_pedestrian[idx]
         if not peds.any():
             return np.inf, np.inf
-        d = np.linalg.norm(pos[peds] - self._robot_pos, axis=1)
+        d = self._agent_distances()[peds]
         i = int(np.argmin(d))
         surface = float(d[i] - self.config["robot"]["radius"] - self._a.radii[idx[peds][i]])
         return float(d[i]), surface
+
+    def _agent_distances(self) -> np.ndarray:
+        """Centre distances robot -> present agents, computed once per step."""
+        if self._dist_cache_step != self._step_count:
+            diff = self._agents[1] - self._robot_pos
+            self._dist_cache = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+            self._dist_cache_step = self._step_count
+        return self._dist_cache
 
     def _expected_intrusions(self) -> float:
         if (
@@ -406,7 +457,7 @@ class DiLongCrowdEnv(gym.Env):
         idx, pos, vel = self._agents
         if len(idx) == 0:
             return idx, pos, vel, np.zeros(0, np.int64)
-        d = np.linalg.norm(pos - self._robot_pos, axis=1)
+        d = self._agent_distances()
         near = np.flatnonzero(d <= self.config["observation"]["max_distance"])
         n = self.config["observation"]["n_agents"]
         order = near[np.argsort(d[near], kind="stable")[:n]]
@@ -440,7 +491,7 @@ class DiLongCrowdEnv(gym.Env):
             "time": self.t - self._t0,
             "scene_time": self.t,
             "rewards": rewards,
-            "goal_distance": float(np.linalg.norm(self._goal - self._robot_pos)),
+            "goal_distance": math.hypot(*(self._goal - self._robot_pos)),
             "n_agents": len(self._agents[0]),
         }
 
@@ -476,11 +527,7 @@ class DiLongCrowdEnv(gym.Env):
         if self.predictor is not None and self._forecast is not None:
             sel, spos, svel, order = self._observed()
             if len(sel):
-                f, weights = self._forecasts_for(sel, spos, svel)
-                forecasts = f[
-                    :, : self.config["observation"]["samples"], : self.config["observation"]["horizon_steps"]
-                ]
-                weights = weights[:, : self.config["observation"]["samples"]]
+                forecasts, weights = self._forecasts_for(sel, spos, svel)
                 owner = order
         state = RenderState(
             time_s=self.t - self._t0,
@@ -523,15 +570,6 @@ def _assets_key(config: dict) -> tuple:
     )
 
 
-def _bridge_velocities(idx0, pos0, vel0, idx1, pos1, dt) -> np.ndarray:
-    """Velocities that carry each agent from its position now to its recorded position after dt."""
-    out = vel0.copy()
-    if len(idx0) and len(idx1):
-        _, i0, i1 = np.intersect1d(idx0, idx1, assume_unique=True, return_indices=True)
-        out[i0] = (pos1[i1] - pos0[i0]) / dt
-    return out
-
-
 def _free_space(labels: np.ndarray, meters_per_pixel: float, clearance_m: float) -> np.ndarray:
     """Walkable pixels at least ``clearance_m`` from blocking classes and from the image border."""
     walkable = np.isin(labels, WALKABLE_CLASSES)
@@ -561,6 +599,7 @@ class _ReplayWithFreeStartGoal:
         replay = assets.replay
         self.agent_ids = replay.agent_ids
         self.spans = replay.spans
+        self.t_end = replay.t_end
         self._replay = replay
         free = assets.free_space
         mpp = assets.scene.meters_per_pixel

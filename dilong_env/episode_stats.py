@@ -6,6 +6,8 @@ people): intimate space < 0.45 m, personal space < 1.2 m (Hall, 1966).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 INTIMATE_M = 0.45
@@ -31,7 +33,7 @@ class EpisodeStats:
     def update(self, position: np.ndarray, velocity: np.ndarray, nearest_pedestrian: float) -> None:
         """Add one step; ``nearest_pedestrian`` = centre distance to the closest pedestrian (inf if none)."""
         self.time += self.dt
-        self.path_length += float(np.linalg.norm(position - self._last))
+        self.path_length += math.hypot(*(position - self._last))
         self._last = np.asarray(position, np.float64).copy()
         self.velocities.append(np.asarray(velocity, np.float64).copy())
         self.min_distance = min(self.min_distance, nearest_pedestrian)

@@ -103,7 +103,8 @@ def sample_replace_episode(
     k = int(rng.integers(len(candidates)))
     i = candidates[k]
     t0, t1 = float(spans[i, 0]), float(spans[i, 1])
-    limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0))
+    # the recording ends at replay.t_end: past it the scene is empty, so the limit stops there
+    limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0), replay.t_end - t0)
     return Episode(
         scene=scene_id,
         start_time=t0,

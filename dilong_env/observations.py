@@ -92,27 +92,44 @@ class KinematicsObservation:
         """The observation (flat arrays, see the module docstring)."""
         return {k: v.reshape(-1) for k, v in self._build(x).items()}
 
+    def _to_frame(self, v: np.ndarray, heading: float) -> np.ndarray:
+        """World vectors (..., 2) in the observation frame (a no-op for the world frame)."""
+        if self.frame == "world":
+            return v
+        return v @ self._rotation(heading).T
+
     def _build(self, x: ObservationInputs) -> dict[str, np.ndarray]:
-        rot = self._rotation(x.robot_heading)
-        goal = (x.goal - x.robot_position) @ rot.T
-        vel = x.robot_velocity @ rot.T
+        # np.minimum/np.maximum rather than np.clip: a fraction of its call overhead at these sizes
+        goal = self._to_frame(x.goal - x.robot_position, x.robot_heading)
+        vel = self._to_frame(x.robot_velocity, x.robot_heading)
         heading = x.robot_heading if self.frame == "world" else 0.0
-        robot = np.array(
-            [goal[0], goal[1], np.hypot(*goal), vel[0], vel[1], np.cos(heading), np.sin(heading)]
-        )
-        robot[:3] = np.clip(robot[:3], -POSITION_BOUND, POSITION_BOUND)
-        robot[3:5] = np.clip(robot[3:5], -SPEED_BOUND, SPEED_BOUND)
+        robot = np.empty(7, np.float32)
+        robot[0:2] = goal
+        robot[2] = np.sqrt(goal[0] * goal[0] + goal[1] * goal[1])
+        robot[3:5] = vel
+        robot[5] = np.cos(heading)
+        robot[6] = np.sin(heading)
+        np.minimum(np.maximum(robot[:3], -POSITION_BOUND, out=robot[:3]), POSITION_BOUND, out=robot[:3])
+        np.minimum(np.maximum(robot[3:5], -SPEED_BOUND, out=robot[3:5]), SPEED_BOUND, out=robot[3:5])
         n = len(x.agent_positions)
         agents = np.zeros((self.n_agents, 4 + N_CLASSES), np.float32)
         mask = np.zeros(self.n_agents, np.float32)
         if n:
-            agents[:n, 0:2] = np.clip(
-                (x.agent_positions - x.robot_position) @ rot.T, -POSITION_BOUND, POSITION_BOUND
+            agents[:n, 0:2] = self._to_frame(x.agent_positions - x.robot_position, x.robot_heading)
+            agents[:n, 2:4] = self._to_frame(x.agent_velocities, x.robot_heading)
+            np.minimum(
+                np.maximum(agents[:n, 0:2], -POSITION_BOUND, out=agents[:n, 0:2]),
+                POSITION_BOUND,
+                out=agents[:n, 0:2],
             )
-            agents[:n, 2:4] = np.clip(x.agent_velocities @ rot.T, -SPEED_BOUND, SPEED_BOUND)
+            np.minimum(
+                np.maximum(agents[:n, 2:4], -SPEED_BOUND, out=agents[:n, 2:4]),
+                SPEED_BOUND,
+                out=agents[:n, 2:4],
+            )
             agents[np.arange(n), 4 + x.agent_classes] = 1.0
             mask[:n] = 1.0
-        return {"robot": robot.astype(np.float32), "agents": agents, "agents_mask": mask}
+        return {"robot": robot, "agents": agents, "agents_mask": mask}
 
 
 class ForecastObservation(KinematicsObservation):
@@ -136,9 +153,11 @@ class ForecastObservation(KinematicsObservation):
         w = np.zeros((self.n_agents, self.samples), np.float32)
         n = len(x.agent_positions)
         if n and x.forecasts is not None:
-            rot = self._rotation(x.robot_heading)
-            rel = (x.forecasts[:, : self.samples, : self.horizon] - x.robot_position) @ rot.T
-            fc[:n] = np.clip(rel, -POSITION_BOUND, POSITION_BOUND)
+            view = fc[:n]
+            view[...] = self._to_frame(
+                x.forecasts[:, : self.samples, : self.horizon] - x.robot_position, x.robot_heading
+            )
+            np.minimum(np.maximum(view, -POSITION_BOUND, out=view), POSITION_BOUND, out=view)
             if x.forecast_weights is not None:
                 ws = x.forecast_weights[:, : self.samples]
                 w[:n] = ws / np.maximum(ws.sum(axis=1, keepdims=True), 1e-12)

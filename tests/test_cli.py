@@ -39,3 +39,26 @@ def test_unknown_option_value_is_rejected() -> None:
         text=True,
     )
     assert proc.returncode == 2 and "invalid choice: 'kitti'" in proc.stderr
+
+
+def test_env_episodes_and_video(tmp_path: Path, capsys) -> None:
+    import cv2
+
+    from dilong_env.episodes import read_manifest
+
+    manifest = tmp_path / "episodes.json"
+    assert main(["env", "episodes", "--n", "3", "--seed", "1", "--out", str(manifest)]) == 0
+    episodes = read_manifest(manifest)
+    assert len(episodes) == 3 and all(e.scene == "synthetic:plaza" and e.seed == 1 for e in episodes)
+    again = tmp_path / "again.json"
+    assert main(["env", "episodes", "--n", "3", "--seed", "1", "--out", str(again)]) == 0
+    assert read_manifest(again) == episodes  # the seed fixes the manifest
+    video, png = tmp_path / "run.mp4", tmp_path / "run.png"
+    argv = ["env", "video", "--episodes", str(manifest), "--index", "2", "--max-steps", "12"]
+    argv += ["--out", str(video), "--png", str(png)]
+    assert main(argv) == 0
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 13
+    cap.release()
+    assert cv2.imread(str(png)) is not None
+    assert "wrote" in capsys.readouterr().out
