@@ -30,7 +30,7 @@ from dilong_env.world import World, WorldConfig, extract_obstacles
 from predictors.data import catalog
 from predictors.data.cache import ArrayCache
 from predictors.data.scene import AGENT_CLASSES, PEDESTRIAN, SEMANTIC_CLASSES, Scene
-from predictors.protocol import LONG_TERM, SHORT_TERM
+from predictors.protocol import LONG_TERM, SHORT_TERM, SceneContext
 from predictors.registry import make_predictor
 
 #: Semantic classes the robot cannot enter (become pymunk obstacles): structure and tree.
@@ -151,6 +151,14 @@ class DiLongCrowdEnv(gym.Env):
                 "files": [str(p) for p in catalog.scene_input_files(scene_id, cfg["data_root"])],
                 "predictor_id": predictor_identity(cfg["predictor"], cfg["predictor_kwargs"]),
             }
+            context = None
+            if getattr(self.predictor, "needs_context", False):
+                context = SceneContext(
+                    scene_id,
+                    None,
+                    scene.meters_per_pixel,
+                    semantic_labels=scene.semantic_labels if scene.has_semantic_map else None,
+                )
             assets.forecasts = ForecastProvider(
                 self.predictor,
                 replay,
@@ -159,6 +167,7 @@ class DiLongCrowdEnv(gym.Env):
                 seed=cfg["forecast"]["seed"],
                 cache=cache,
                 cache_identity=identity,
+                context=context,
             )
         self._assets[scene_id] = assets
         return assets

@@ -28,7 +28,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from predictors.data.cache import ArrayCache, cache_key
-from predictors.protocol import PredictionRequest, Predictor
+from predictors.protocol import PredictionRequest, Predictor, SceneContext
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,7 @@ class ForecastProvider:
         cache: ArrayCache | None = None,
         cache_identity: dict | None = None,
         progress: bool = False,
+        context: SceneContext | None = None,
     ):
         self.predictor = predictor
         self.replay = replay
@@ -88,6 +89,7 @@ class ForecastProvider:
         self.interval = interval
         self.seed = seed
         self._fps = float(predictor.fps)
+        self.context = context
         self._grid: dict[int, ForecastSet] | None = None
         if cache is not None:
             self._grid = self._load_or_compute_grid(cache, cache_identity or {}, progress)
@@ -107,7 +109,7 @@ class ForecastProvider:
                 np.concatenate([np.ones((len(idx), 1), bool), valid], axis=1),
                 backward=False,
             )[:, 1:]
-        return PredictionRequest(history=history, future=future)
+        return PredictionRequest(history=history, context=self.context, future=future)
 
     def replay_history(self, idx: np.ndarray, t: float) -> np.ndarray:
         """(n, K_p, 2) recorded history at the predictor's fps, invalid steps filled (see module doc)."""

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -109,22 +108,47 @@ def _check_setting(predictor: Predictor, setting: ForecastSetting, source: objec
         )
 
 
+def _batches(windows: Windows, batch_size: int, by_scene: bool) -> list[np.ndarray]:
+    if not by_scene:
+        return [np.arange(s, min(s + batch_size, len(windows))) for s in range(0, len(windows), batch_size)]
+    out = []
+    for k in np.unique(windows.scene_index):
+        rows = np.flatnonzero(windows.scene_index == k)
+        out += [rows[s : s + batch_size] for s in range(0, len(rows), batch_size)]
+    return out
+
+
 def forecast_windows(
-    predictor: Predictor, windows: Windows, samples: int, seed: int, batch_size: int = 1024, progress=None
+    predictor: Predictor,
+    windows: Windows,
+    samples: int,
+    seed: int,
+    batch_size: int = 1024,
+    progress=None,
+    data_root: str | None = None,
 ) -> np.ndarray:
-    """(N, S, K_f, 2) metre samples for every window, in batches, from one seeded generator."""
+    """(N, S, K_f, 2) metre samples for every window, in batches, from one seeded generator.
+
+    Predictors that declare ``needs_context`` get each batch from one scene with its semantic map.
+    """
     rng = np.random.default_rng(seed)
     k_p = windows.obs_len
+    needs_context = bool(getattr(predictor, "needs_context", False))
     out = np.empty((len(windows), samples, windows.pred_len, 2))
-    for start in range(0, len(windows), batch_size):
-        sl = slice(start, start + batch_size)
+    for rows in _batches(windows, batch_size, needs_context):
+        context = None
+        if needs_context:
+            from predictors.context import scene_context
+
+            context = scene_context(windows.scene_of(rows[0]), data_root, windows.meters_per_pixel[rows[0]])
         request = PredictionRequest(
-            history=windows.obs[sl],
-            neighbours=windows.neighbours[sl, :, :k_p].astype(np.float64),
-            neighbour_mask=windows.neighbour_mask[sl, :, :k_p],
-            future=windows.fut[sl] if predictor.name == "oracle" else None,
+            history=windows.obs[rows],
+            neighbours=windows.neighbours[rows, :, :k_p].astype(np.float64),
+            neighbour_mask=windows.neighbour_mask[rows, :, :k_p],
+            context=context,
+            future=windows.fut[rows] if predictor.name == "oracle" else None,
         )
-        out[sl] = predictor.predict(request, samples, rng).samples
+        out[rows] = predictor.predict(request, samples, rng).samples
         if progress is not None:
             progress.update(1)
     return out
@@ -139,11 +163,13 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     pixels = unit == "px"
     scale = 1.0 / windows.meters_per_pixel if pixels else np.ones(len(windows))
     per_seed = []
-    n_batches = math.ceil(len(windows) / config.batch_size)
+    n_batches = len(_batches(windows, config.batch_size, bool(getattr(predictor, "needs_context", False))))
     with tqdm(total=n_batches * config.seeds, desc=f"{predictor.name} {config.dataset} {config.setting}",
               disable=not progress, unit="batch") as bar:  # fmt: skip
         for seed in range(config.seeds):
-            samples = forecast_windows(predictor, windows, config.samples, seed, config.batch_size, bar)
+            samples = forecast_windows(
+                predictor, windows, config.samples, seed, config.batch_size, bar, config.data_root
+            )
             scores = evaluate_forecast(
                 samples, windows.fut, unit_scale=scale, miss_threshold=(threshold, unit)
             )

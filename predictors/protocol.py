@@ -56,11 +56,25 @@ class SceneContext:
     semantic_map: np.ndarray | None  # (C, H, W) float32 one-hot, or None when the scene has none
     meters_per_pixel: float
     origin: np.ndarray = field(default_factory=lambda: np.zeros(2))  # world metres of map pixel (0, 0)
+    #: (H, W) uint8 class labels (the compact form of ``semantic_map``); models may use either.
+    semantic_labels: np.ndarray | None = None
+
+    def labels(self) -> np.ndarray | None:
+        """(H, W) labels, from ``semantic_labels`` or the argmax of ``semantic_map``."""
+        if self.semantic_labels is not None:
+            return self.semantic_labels
+        if self.semantic_map is not None:
+            return np.argmax(self.semantic_map, axis=0).astype(np.uint8)
+        return None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.meters_per_pixel) and self.meters_per_pixel > 0):
             raise ValueError(
                 f"{self.scene_id}: meters_per_pixel must be positive, got {self.meters_per_pixel}"
+            )
+        if self.semantic_labels is not None and np.ndim(self.semantic_labels) != 2:
+            raise ValueError(
+                f"{self.scene_id}: semantic_labels must be (H, W), got shape {np.shape(self.semantic_labels)}"
             )
         if self.semantic_map is not None and np.ndim(self.semantic_map) != 3:
             raise ValueError(
