@@ -79,6 +79,28 @@ def cmd_predict_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_predict_train(args: argparse.Namespace) -> int:
+    from predictors.dilong.training import TrainConfig, resolve_config, train
+
+    explicit = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr") if getattr(args, k) is not None}
+    config = TrainConfig(
+        preset=args.config,
+        dataset=args.dataset,
+        setting=args.setting,
+        out=str(args.out),
+        seed=args.seed,
+        data_root=args.data_root,
+        device=args.device,
+        threads=args.threads,
+        max_train_windows=args.max_train_windows,
+        **explicit,
+    )
+    config = resolve_config(config, explicit)
+    out = train(config, resume=args.resume, progress=not args.quiet)
+    print(f"checkpoints and metrics in {out} (best: {out / 'best.pt'})")
+    return 0
+
+
 def format_eval_result(result: dict) -> str:
     """The table `dilong predict eval` prints: metrics with mean +- std over seeds."""
 
@@ -253,6 +275,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, help="also write the result record to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predict_eval)
+    p = predict.add_parser("train", help="train the Di-Long teacher/student pair on the processed SDD splits")
+    p.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="size preset (default: cpu)")
+    p.add_argument("--dataset", default="sdd", choices=["sdd"])
+    p.add_argument("--setting", default="long", choices=["long", "short"])
+    _add_data_root(p)
+    p.add_argument(
+        "--out", type=Path, default=Path("runs/dilong"), help="output folder (default: runs/dilong)"
+    )
+    p.add_argument("--epochs", type=int, default=None, help="default: the preset's")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
+    p.add_argument("--lr", type=float, default=None, help="default: the preset's")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt exactly")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--max-train-windows", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_predict_train)
 
     envp = sub.add_parser("env", help="the DiLongCrowd-v0 environment").add_subparsers(
         dest="action", required=True

@@ -38,6 +38,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "horizon_steps": 30,  # H forecast steps in the observation (<= predictor's K_f)
         "frame": "world",  # "world": world axes centred on the robot; "robot": rotated by heading
         "max_distance": 20.0,  # m, agents farther than this are not observed
+        "n_rays": 16,  # range-scan rays to static obstacles and walls (0: no "obstacles" key)
+        "ray_range": 5.0,  # m, the scan's reach (ranges are capped here)
     },
     "predictor": "cv",  # "none", "cv", "cv-sampled", "linear", "oracle", "dilong"
     "predictor_kwargs": {},  # extra constructor arguments (e.g. {"checkpoint": "..."} for dilong)
@@ -148,6 +150,12 @@ def validate_config(config: Mapping[str, Any]) -> None:
         value = _get(config, key)
         if not value > 0:
             raise ConfigError(f"config {key!r} must be positive, got {value!r}")
+    if config["observation"]["n_rays"] < 0:
+        raise ConfigError(f"config 'observation.n_rays' must be >= 0, got {config['observation']['n_rays']}")
+    if not config["observation"]["ray_range"] > 0:
+        raise ConfigError(
+            f"config 'observation.ray_range' must be positive, got {config['observation']['ray_range']}"
+        )
     for key in (
         "observation.n_agents",
         "observation.samples",

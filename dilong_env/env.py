@@ -24,6 +24,7 @@ from dilong_env.episode_stats import EpisodeStats
 from dilong_env.episodes import Episode, sample_random_episode, sample_replace_episode
 from dilong_env.forecasting import ForecastProvider, ForecastSet, fill_invalid, predictor_identity
 from dilong_env.observations import ObservationInputs, make_observation_type
+from dilong_env.range_scan import RangeScanner
 from dilong_env.replay import ReactiveConfig, ReactiveCrowd, ReplayTracks
 from dilong_env.rewards import expected_intrusions, reward_components
 from dilong_env.world import World, WorldConfig, extract_obstacles
@@ -52,6 +53,7 @@ class SceneAssets:
     class_index: np.ndarray  # (A,) int
     radii: np.ndarray  # (A,) m
     is_pedestrian: np.ndarray  # (A,) bool
+    scanner: RangeScanner | None = None
     forecasts: ForecastProvider | None = None
     renderer: Any = None
     extras: dict = field(default_factory=dict)
@@ -169,6 +171,14 @@ class DiLongCrowdEnv(gym.Env):
                 cache_identity=identity,
                 context=context,
             )
+        obs_cfg = cfg["observation"]
+        assets.scanner = RangeScanner(
+            obstacles,
+            scene.extent_m,
+            obs_cfg["n_rays"],
+            obs_cfg["ray_range"],
+            robot_radius=cfg["robot"]["radius"],
+        )
         self._assets[scene_id] = assets
         return assets
 
@@ -491,6 +501,9 @@ class DiLongCrowdEnv(gym.Env):
             agent_classes=self._a.class_index[idx],
             forecasts=forecasts,
             forecast_weights=weights,
+            ranges=self._a.scanner.scan(
+                self._robot_pos, self._heading if self.config["observation"]["frame"] == "robot" else 0.0
+            ),
         )
         return self.observation_type.build(inputs)
 
@@ -576,6 +589,8 @@ def _assets_key(config: dict) -> tuple:
         repr(config["predictor_kwargs"]),
         repr(config["forecast"]),
         config["mode"],
+        config["observation"]["n_rays"],
+        config["observation"]["ray_range"],
     )
 
 

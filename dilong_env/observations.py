@@ -8,6 +8,9 @@ images) in a Dict space, so every key is 1-D; the logical shape below is recover
 - ``agents`` (N, 4 + C): per observed agent, offset (x, y) from the robot, velocity (x, y) and a
   one-hot of its class (C = 6: Pedestrian, Biker, Skater, Cart, Car, Bus);
 - ``agents_mask`` (N,): 1 for a real agent, 0 for padding (padded rows are all zero);
+- ``obstacles`` (R,): a range scan, metres from the robot's surface to the nearest static
+  obstacle or wall along R directions evenly spaced from the frame's x axis, capped at
+  ``ray_range`` (absent when ``n_rays`` is 0);
 - ``forecast`` (N, S, H, 2): S forecast samples of H future positions of each observed agent,
   as offsets from the robot's current position;
 - ``forecast_weights`` (N, S): sample weights (uniform when the predictor gives none).
@@ -45,6 +48,7 @@ class ObservationInputs:
     agent_classes: np.ndarray  # (n,) int index into AGENT_CLASSES
     forecasts: np.ndarray | None  # (n, S, H, 2) absolute positions
     forecast_weights: np.ndarray | None  # (n, S)
+    ranges: np.ndarray | None = None  # (R,) range scan, m
 
 
 class KinematicsObservation:
@@ -53,6 +57,8 @@ class KinematicsObservation:
     def __init__(self, cfg: dict):
         self.n_agents = int(cfg["n_agents"])
         self.frame = cfg["frame"]
+        self.n_rays = int(cfg["n_rays"])
+        self.ray_range = float(cfg["ray_range"])
 
     def _rotation(self, heading: float) -> np.ndarray:
         if self.frame == "world":
@@ -75,6 +81,11 @@ class KinematicsObservation:
             "robot": spaces.Box(robot_low, robot_high, dtype=np.float32),
             "agents": spaces.Box(np.tile(agent_low, (n, 1)), np.tile(agent_high, (n, 1)), dtype=np.float32),
             "agents_mask": spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32),
+            **(
+                {"obstacles": spaces.Box(0.0, self.ray_range, shape=(self.n_rays,), dtype=np.float32)}
+                if self.n_rays
+                else {}
+            ),
         }
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
@@ -129,7 +140,11 @@ class KinematicsObservation:
             )
             agents[np.arange(n), 4 + x.agent_classes] = 1.0
             mask[:n] = 1.0
-        return {"robot": robot, "agents": agents, "agents_mask": mask}
+        out = {"robot": robot, "agents": agents, "agents_mask": mask}
+        if self.n_rays:
+            ranges = np.zeros(self.n_rays, np.float32) if x.ranges is None else x.ranges
+            out["obstacles"] = np.minimum(np.maximum(ranges, 0.0), self.ray_range).astype(np.float32)
+        return out
 
 
 class ForecastObservation(KinematicsObservation):
