@@ -104,6 +104,7 @@ class _View:
     radii: np.ndarray  # (n,) m, from the class one-hot
     forecast: np.ndarray | None  # (n, S, H, 2) offsets from the robot, or None
     weights: np.ndarray | None  # (n, S)
+    ranges: np.ndarray | None = None  # (R,) range scan to static obstacles, m from the robot's surface
 
 
 class _BasePolicy:
@@ -117,16 +118,12 @@ class _BasePolicy:
     def reset(self, env: Any) -> None:
         """Read the config constants and the observation layout of ``env``."""
         cfg = env.config
-        if cfg["action"]["type"] == "holonomic" and cfg["observation"]["frame"] == "robot":
-            raise ValueError(
-                f"{self.name}: holonomic actions are in world axes, but with observation.frame='robot' "
-                "the world heading is not observable; use frame 'world' or action type 'unicycle'"
-            )
         self._shapes = observation_shapes(cfg["observation"])
         self._action_cfg = cfg["action"]
         self.max_speed = float(cfg["action"]["max_speed"])
         self.preferred_speed = min(float(cfg["robot"]["preferred_speed"]), self.max_speed)
         self.robot_radius = float(cfg["robot"]["radius"])
+        self._ray_range = float(cfg["observation"]["ray_range"])
         self.dt = float(env.dt)
         self.fps = float(env.predictor.fps) if getattr(env, "predictor", None) is not None else None
         radii = WorldConfig().agent_radii
@@ -155,6 +152,7 @@ class _BasePolicy:
             radii=self._class_radii[classes],
             forecast=forecast,
             weights=weights,
+            ranges=np.asarray(obs["obstacles"], np.float64) if "obstacles" in obs else None,
         )
 
     def _goal_velocity(self, goal: np.ndarray, slow_radius: float = 1.0) -> np.ndarray:
@@ -267,6 +265,10 @@ class ForecastMPCConfig:
     #: Up to this time the risk is also taken from the observed velocities (constant velocity): the
     #: larger of the two per agent and step. 0 = forecasts only.
     kinematic_horizon_s: float = 1.0
+    #: Penalty for a rollout that runs into a static obstacle seen by the range scan (discounted
+    #: like the collision risk); the scan's ray nearest each rollout point's bearing decides.
+    w_obstacle: float = 10.0
+    obstacle_margin: float = 0.1  # m kept from static obstacles
 
 
 class ForecastMPCPolicy(_BasePolicy):
@@ -417,8 +419,28 @@ class ForecastMPCPolicy(_BasePolicy):
             p_any = 1.0 - np.prod(1.0 - np.minimum(p_agent, 1.0), axis=1)  # (K, M)
             risk = (p_any * np.exp(-times / cfg.discount_s)[None]).max(axis=1)
         effort = np.hypot(*(cands - view.velocity).T) / self.max_speed
-        score = progress - cfg.w_collision * risk - cfg.w_effort * effort
+        blocked = self._obstacle_risk(robot, times, view.ranges)
+        score = progress - cfg.w_collision * risk - cfg.w_obstacle * blocked - cfg.w_effort * effort
         return cands, score, risk, age
+
+    def _obstacle_risk(self, robot: np.ndarray, times: np.ndarray, ranges: np.ndarray | None) -> np.ndarray:
+        """(K,) discounted indicator that a rollout (K, M, 2) touches a scanned obstacle point.
+
+        Each ray that hit something gives one obstacle surface point; the robot's rolled-out
+        centre must keep its radius plus ``obstacle_margin`` from all of them.
+        """
+        if ranges is None or len(ranges) == 0:
+            return np.zeros(len(robot))
+        n = len(ranges)
+        hit_rays = ranges < self._ray_range - 1e-6
+        if not hit_rays.any():
+            return np.zeros(len(robot))
+        ang = np.arange(n)[hit_rays] * (2 * np.pi / n)
+        pts = (ranges[hit_rays] + self.robot_radius)[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        d2 = ((robot[:, :, None, :] - pts[None, None]) ** 2).sum(axis=-1).min(axis=2)  # (K, M)
+        hit = d2 < (self.robot_radius + self.cfg.obstacle_margin) ** 2
+        hit[:, 0] = False  # where the robot is now: touching already is the env's business
+        return (hit * np.exp(-times / self.cfg.discount_s)[None]).max(axis=1)
 
     def act(self, obs: dict, env: Any) -> np.ndarray:
         """Execute the best-scoring candidate velocity."""

@@ -20,11 +20,16 @@ def _checked(action: np.ndarray) -> np.ndarray:
 
 
 class HolonomicAction:
-    """(vx, vy) in [-1, 1]^2, scaled by ``max_speed`` (norm capped), world axes."""
+    """(vx, vy) in [-1, 1]^2, scaled by ``max_speed`` (norm capped).
 
-    def __init__(self, cfg: dict):
+    In the observation's frame: world axes with ``frame="world"``, the robot's heading frame
+    (x forward) with ``frame="robot"``, so a policy never needs a quantity it cannot observe.
+    """
+
+    def __init__(self, cfg: dict, frame: str = "world"):
         self.max_speed = float(cfg["max_speed"])
         self.max_accel = float(cfg["max_acceleration"])
+        self.frame = frame
 
     @property
     def space(self) -> spaces.Box:
@@ -35,6 +40,9 @@ class HolonomicAction:
     ) -> tuple[np.ndarray, float]:
         """(new world velocity, new heading): heading follows the motion direction."""
         target = _checked(action) * self.max_speed
+        if self.frame == "robot":
+            c, s = np.cos(heading), np.sin(heading)
+            target = np.array([c * target[0] - s * target[1], s * target[0] + c * target[1]])
         speed = float(np.hypot(*target))
         if speed > self.max_speed:
             target *= self.max_speed / speed
@@ -53,6 +61,9 @@ class HolonomicAction:
         n = float(np.hypot(*d))
         if n < 1e-9:
             return np.zeros(2, np.float32)
+        if self.frame == "robot":
+            c, s = np.cos(heading), np.sin(heading)
+            d = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
         return (d / n * min(speed, self.max_speed) / self.max_speed).astype(np.float32)
 
 
@@ -91,9 +102,9 @@ class UnicycleAction:
         return np.array([forward, omega], np.float32)
 
 
-def make_action_type(cfg: dict) -> HolonomicAction | UnicycleAction:
+def make_action_type(cfg: dict, frame: str = "world") -> HolonomicAction | UnicycleAction:
     if cfg["type"] == "holonomic":
-        return HolonomicAction(cfg)
+        return HolonomicAction(cfg, frame)
     if cfg["type"] == "unicycle":
         return UnicycleAction(cfg)
     raise ValueError(f"unknown action type {cfg['type']!r}; expected 'holonomic' or 'unicycle'")

@@ -38,7 +38,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "horizon_steps": 30,  # H forecast steps in the observation (<= predictor's K_f)
         "frame": "world",  # "world": world axes centred on the robot; "robot": rotated by heading
         "max_distance": 20.0,  # m, agents farther than this are not observed
-        "n_rays": 16,  # range-scan rays to static obstacles and walls (0: no "obstacles" key)
+        "n_rays": 32,  # range-scan rays to static obstacles and walls (0: no "obstacles" key)
         "ray_range": 5.0,  # m, the scan's reach (ranges are capped here)
     },
     "predictor": "cv",  # "none", "cv", "cv-sampled", "linear", "oracle", "dilong"

@@ -106,7 +106,7 @@ class DiLongCrowdEnv(gym.Env):
                     "the "
                     f"predictor's horizon ({self.predictor.pred_len} steps at {self.predictor.fps:g} fps)"
                 )
-        self.action_type = make_action_type(config["action"])
+        self.action_type = make_action_type(config["action"], config["observation"]["frame"])
         self.observation_type = make_observation_type(config["observation"])
         self.action_space = self.action_type.space
         self.observation_space = self.observation_type.space

@@ -123,10 +123,17 @@ def test_make_policy_and_frame_checks() -> None:
         make_policy("astar")
     assert isinstance(make_policy("forecast-mpc", margin=0.5), ForecastMPCPolicy)
     assert make_policy("forecast-mpc", margin=0.5).cfg.margin == 0.5
+    # robot frame + holonomic: the action is read in the robot's frame too, so the goal is reachable
     env = DiLongCrowdEnv(config={**FAST, "observation": {"frame": "robot"}})
-    env.reset(seed=0)
-    with pytest.raises(ValueError, match="heading is not observable"):
-        GoalPolicy().reset(env)
+    obs, info = env.reset(seed=0)
+    policy = GoalPolicy()
+    policy.reset(env)
+    start = info["goal_distance"]
+    for _ in range(10):
+        obs, _, term, trunc, info = env.step(policy.act(obs, env))
+        if term or trunc:
+            break
+    assert info["goal_distance"] < start - 1.0
     with pytest.raises(RuntimeError, match="call reset"):
         GoalPolicy().act(env.reset(seed=0)[0], env)
 
