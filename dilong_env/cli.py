@@ -93,12 +93,29 @@ def cmd_predict_train(args: argparse.Namespace) -> int:
         device=args.device,
         threads=args.threads,
         max_train_windows=args.max_train_windows,
+        val_max_windows=args.val_max_windows,
+        model=_json_arg(args.model_overrides, "--model-overrides"),
+        crop=_json_arg(args.crop_overrides, "--crop-overrides"),
         **explicit,
     )
     config = resolve_config(config, explicit)
     out = train(config, resume=args.resume, progress=not args.quiet)
     print(f"checkpoints and metrics in {out} (best: {out / 'best.pt'})")
     return 0
+
+
+def _json_arg(text: str | None, flag: str) -> dict:
+    import json
+
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{flag} must be a JSON object, e.g. '{{\"n_layers\": 1}}': {exc}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{flag} must be a JSON object, got {type(value).__name__}")
+    return value
 
 
 def format_eval_result(result: dict) -> str:
@@ -290,7 +307,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt exactly")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    p.add_argument("--max-train-windows", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument(
+        "--model-overrides", default=None, help="DiLongConfig fields as JSON, e.g. '{\"n_layers\": 1}'"
+    )
+    p.add_argument("--crop-overrides", default=None, help="CropSpec fields as JSON, e.g. '{\"grid\": 32}'")
+    p.add_argument(
+        "--max-train-windows", type=int, default=None, help="use only the first N training windows"
+    )
+    p.add_argument("--val-max-windows", type=int, default=512, help="validation subset size (default 512)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predict_train)
 

@@ -1,0 +1,1 @@
+"""Di-Long teacher/student trajectory forecaster: heatmaps, goal module, sampling, temporal module."""

@@ -1,0 +1,165 @@
+"""The ``dilong`` predictor: a trained student behind the `Predictor` protocol, for the env and eval.
+
+It forecasts a whole batch of agents in one call: agent-centred crops of the scene's semantic map
+(from the request's `SceneContext`; an all-unlabeled map without one), histories and neighbours
+converted to crop cells, the student's goal sampling and autoregressive decoding, and the
+samples back to metres. Neighbours: those of the request, or, when it has none, the other agents
+of the same request (the env forecasts every pedestrian present at once). Randomness: a torch
+generator seeded from the numpy generator passed in, so equal generators give equal forecasts.
+
+Positions beyond the crop are clamped to its border by the heatmap encoder (documented in
+`predictors.dilong.heatmaps`); forecasts can still leave the crop, the decoder is not bounded.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from predictors.dilong.crops import SceneMaps, crop_batch, to_cells, to_meters
+from predictors.dilong.training import build_model, load_checkpoint
+from predictors.protocol import Forecast, PredictionRequest, SceneContext
+from predictors.registry import register_predictor
+
+#: The shipped long-term SDD checkpoint (trained with the ``cpu`` preset; see the README).
+DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "sdd_long_cpu.pt"
+
+
+class DiLongPredictor:
+    """Di-Long's student as a `Predictor` (metres in and out)."""
+
+    needs_context = True
+
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        fps: float | None = None,
+        obs_len: int | None = None,
+        pred_len: int | None = None,
+        max_neighbours: int = 16,
+        neighbour_radius: float = 20.0,
+        batch_size: int = 256,
+    ):
+        path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+        if not path.is_file():
+            hint = (
+                "no Di-Long checkpoint is shipped with this install yet; train one with "
+                "`dilong predict train` and pass checkpoint=... (env: predictor_kwargs={'checkpoint': ...})"
+                if not checkpoint
+                else "check the path"
+            )
+            raise FileNotFoundError(f"Di-Long checkpoint {path} does not exist: {hint}")
+        payload = load_checkpoint(path)
+        self.net, self.spec, self.train_config = build_model(payload)
+        self.net.eval()
+        self.checkpoint = str(path)
+        self._fps = float(payload["fps"])
+        cfg = self.net.config
+        self._obs_len, self._pred_len = int(cfg.obs_len), int(cfg.pred_len)
+        asked = (fps, obs_len, pred_len)
+        have = (self._fps, self._obs_len, self._pred_len)
+        for name, want, got in zip(("fps", "obs_len", "pred_len"), asked, have, strict=True):
+            if want is not None and not np.isclose(want, got):
+                raise ValueError(
+                    f"checkpoint {path} was trained for fps {have[0]:g} with {have[1]} + {have[2]} steps, "
+                    f"but {name} {want} was requested"
+                )
+        self.max_neighbours = max_neighbours
+        self.neighbour_radius = neighbour_radius
+        self.batch_size = batch_size
+        self._maps = SceneMaps()
+        self._known: set[str] = set()
+
+    @property
+    def name(self) -> str:
+        return "dilong"
+
+    @property
+    def fps(self) -> float:
+        return self._fps
+
+    @property
+    def obs_len(self) -> int:
+        return self._obs_len
+
+    @property
+    def pred_len(self) -> int:
+        return self._pred_len
+
+    def __repr__(self) -> str:
+        return f"DiLongPredictor({self.checkpoint!r}, fps={self._fps:g}, {self._obs_len}+{self._pred_len})"
+
+    # ----------------------------------------------------------------- helpers
+    def _scene_key(self, context: SceneContext | None) -> str:
+        """The crop cache's key for this context's map (registered on first sight)."""
+        if context is None:
+            key, labels, mpp = "none", None, 1.0
+        else:
+            key = f"{context.scene_id}@{context.meters_per_pixel:.9g}"
+            labels, mpp = context.labels(), context.meters_per_pixel
+        if key not in self._known:
+            self._maps.add(key, labels, mpp)
+            self._known.add(key)
+        return key
+
+    def _batch_neighbours(self, history: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each agent's neighbours = the other agents of the request within ``neighbour_radius``."""
+        a = history.shape[0]
+        m = min(self.max_neighbours, max(a - 1, 0))
+        nb = np.zeros((a, m, self._obs_len, 2))
+        mask = np.zeros((a, m, self._obs_len), bool)
+        if m == 0:
+            return nb, mask
+        d = np.linalg.norm(history[:, None, -1] - history[None, :, -1], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        order = np.argsort(d, axis=1)[:, :m]
+        near = np.take_along_axis(d, order, axis=1) <= self.neighbour_radius
+        nb[:] = history[order]
+        mask[:] = near[..., None]
+        nb[~mask] = 0.0
+        return nb, mask
+
+    # ----------------------------------------------------------------- protocol
+    @torch.no_grad()
+    def predict(
+        self, request: PredictionRequest, num_samples: int, generator: np.random.Generator
+    ) -> Forecast:
+        request.validate(self._obs_len, self._pred_len)
+        history = np.asarray(request.history, np.float64)
+        a = history.shape[0]
+        if a == 0:
+            return Forecast(np.zeros((0, num_samples, self._pred_len, 2)))
+        if request.neighbours is not None:
+            nb = np.asarray(request.neighbours, np.float64)
+            nb_mask = np.asarray(request.neighbour_mask, bool) if request.neighbour_mask is not None else None
+            if nb_mask is None:
+                nb_mask = np.isfinite(nb).all(axis=-1)
+        else:
+            nb, nb_mask = self._batch_neighbours(history)
+        key = self._scene_key(request.context)
+        torch_gen = torch.Generator().manual_seed(int(generator.integers(2**63 - 1)))
+        out = np.empty((a, num_samples, self._pred_len, 2))
+        for start in range(0, a, self.batch_size):
+            sl = slice(start, start + self.batch_size)
+            centres = history[sl, -1]
+            semantic = crop_batch(self._maps, [key] * len(centres), centres, self.spec)
+            valid_nb = np.where(nb_mask[sl][..., None], nb[sl], centres[:, None, None])
+            nb_cells = to_cells(valid_nb, centres, self.spec)
+            batch = {
+                "obs": torch.as_tensor(to_cells(history[sl], centres, self.spec), dtype=torch.float32),
+                "semantic": torch.as_tensor(semantic),
+                "neighbours": torch.as_tensor(nb_cells, dtype=torch.float32),
+                "neighbour_mask": torch.as_tensor(nb_mask[sl]),
+            }
+            cells = self.net.predict(batch, num_samples, torch_gen).numpy().astype(np.float64)
+            out[sl] = to_meters(cells, centres, self.spec)
+        return Forecast(out)
+
+
+def _factory(**kwargs) -> DiLongPredictor:
+    return DiLongPredictor(**kwargs)
+
+
+register_predictor("dilong", _factory, overwrite=True)

@@ -1,0 +1,352 @@
+"""The temporal module: a GPT-style decoder-only transformer over the agent's trajectory tokens.
+
+Coordinates here are *normalised*: crop cells relative to the agent's current position (the
+crop centre), divided by a scale (the caller, :class:`~predictors.dilong.model.DiLongNet`, uses
+half the crop side). The token sequence is the observed positions followed by the future ones;
+causal self-attention runs over it, and every block cross-attends to a memory of
+
+- map tokens ``Proj(Patch(Cat(z_hat, M)))``: ViT patches of the re-encoded goal/waypoint
+  heatmaps ``z_hat`` and the semantic crop ``M``, a learned embedding per patch position;
+- social tokens, one per neighbour, embedding its observed positions relative to the agent
+  (padding rows zeroed, their mask as extra inputs); neighbours with no valid row are masked keys.
+
+Attention may share key/value heads between query heads (``kv_heads``; multi-query attention
+at 1, Shazeer 2019): decoding 400 sequences on a CPU is bound by reading the caches, and one
+shared head reads a quarter of what four do.
+
+Agent awareness (AgentFormer's point that attention must know whose token it sees) is kept with
+token-type embeddings: the agent's own tokens, neighbour tokens and map tokens each add their
+own learned type vector.
+
+Each output predicts the *displacement* to the next position (a residual added to the previous
+position, with a zero-initialised head so an untrained model stands still), which trains better
+than absolute positions. Training runs one teacher-forced pass with a causal mask
+(:meth:`TemporalModule.forward`); inference decodes autoregressively with a preallocated
+key/value cache and cross-attention keys/values computed once (:meth:`TemporalModule.generate`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+_TYPE_SELF, _TYPE_NEIGHBOUR, _TYPE_MAP = 0, 1, 2
+
+
+@dataclass
+class Memory:
+    """The cross-attention memory of N sequences: tokens (N, L, d) and validity (N, L) or None."""
+
+    tokens: torch.Tensor
+    valid: torch.Tensor | None = None  # True where a key may be attended; None when all may
+
+
+_NEG_INF = float("-inf")
+
+
+def _attend(
+    q: torch.Tensor, kt: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None, p: float
+) -> torch.Tensor:
+    """Softmax attention: q (N, g, R, hd) (pre-scaled), kt (N, g, hd, L), v (N, g, L, hd) -> (N, g, R, hd).
+
+    ``bias`` (broadcast to (N, g, R, L)) is 0 where a key may be attended and -inf where not.
+    Written out rather than ``F.scaled_dot_product_attention``, whose CPU kernel costs ~5 ms per
+    call for the one-query steps of autoregressive decoding (400 sequences); keys are kept
+    transposed so the products run as plain batched GEMMs without copies.
+    """
+    s = q @ kt
+    if bias is not None:
+        s = s + bias
+    a = torch.softmax(s, dim=-1)
+    if p > 0:
+        a = F.dropout(a, p)
+    return a @ v
+
+
+class _Block(nn.Module):
+    """Pre-LN decoder block: causal self-attention, cross-attention to the memory, MLP.
+
+    Attention has ``n_heads`` query heads sharing ``kv_heads`` key/value heads (grouped-query
+    attention; ``kv_heads == n_heads`` is standard multi-head attention). The ``r = n_heads /
+    kv_heads`` query heads of a group are stacked along the query axis, so one batched GEMM per
+    (sequence, group) serves them all.
+    """
+
+    def __init__(self, d_model: int, n_heads: int, kv_heads: int, ff_mult: int, dropout: float):
+        super().__init__()
+        if d_model % n_heads or n_heads % kv_heads:
+            raise ValueError(
+                f"d_model {d_model} must be divisible by n_heads {n_heads}, "
+                f"and n_heads by kv_heads {kv_heads}"
+            )
+        self.h, self.g, self.hd, self.p = n_heads, kv_heads, d_model // n_heads, dropout
+        self.r = n_heads // kv_heads
+        kv = 2 * kv_heads * self.hd
+        self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.qkv = nn.Linear(d_model, d_model + kv)
+        self.out1 = nn.Linear(d_model, d_model)
+        self.q2 = nn.Linear(d_model, d_model)
+        self.kv2 = nn.Linear(d_model, kv)
+        self.out2 = nn.Linear(d_model, d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, ff_mult * d_model),
+            nn.GELU(),
+            nn.Linear(ff_mult * d_model, d_model),
+        )
+        self.drop = nn.Dropout(dropout)
+
+    def _queries(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, T, d) -> (N, g, r * T, hd), scaled; rows ordered (head in group, step)."""
+        n, t, _ = q.shape
+        q = q * (self.hd**-0.5)
+        if t == 1:
+            return q.view(n, self.g, self.r, self.hd)
+        return q.view(n, t, self.g, self.r, self.hd).permute(0, 2, 3, 1, 4).reshape(n, self.g, self.r * t, -1)
+
+    def _merge(self, a: torch.Tensor, t: int) -> torch.Tensor:
+        """(N, g, r * T, hd) -> (N, T, d)."""
+        n = a.shape[0]
+        if t == 1:
+            return a.reshape(n, 1, self.h * self.hd)
+        return a.view(n, self.g, self.r, t, self.hd).permute(0, 3, 1, 2, 4).reshape(n, t, -1)
+
+    def _kv(self, kv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, L, 2 g hd) -> keys transposed (N, g, hd, L) and values (N, g, L, hd), contiguous."""
+        n, length, _ = kv.shape
+        k, v = kv.view(n, length, 2, self.g, self.hd).unbind(2)
+        return k.permute(0, 2, 3, 1).contiguous(), v.transpose(1, 2).contiguous()
+
+    def cross_kv(self, memory: Memory) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Keys (N, g, hd, L), values (N, g, L, hd) and key bias (N, 1, 1, L) of the memory, computed once."""
+        kt, v = self._kv(self.kv2(memory.tokens))
+        bias = None
+        if memory.valid is not None and not bool(memory.valid.all()):
+            bias = torch.zeros(memory.valid.shape, dtype=kt.dtype, device=kt.device)
+            bias = bias.masked_fill(~memory.valid, _NEG_INF)[:, None, None, :]
+        return kt, v, bias
+
+    def _causal(self, t: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        bias = torch.full((t, t), _NEG_INF, device=device, dtype=dtype).triu(1)
+        return bias.repeat(self.r, 1)  # rows ordered (head in group, step)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
+        cache: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """A whole sequence x (N, T, d), causally; fills ``cache`` (keys, values) rows 0..T-1 if given."""
+        p = self.p if self.training else 0.0
+        t = x.shape[1]
+        qkv = self.qkv(self.ln1(x))
+        d = self.h * self.hd
+        q = self._queries(qkv[..., :d])
+        kt, v = self._kv(qkv[..., d:])
+        if cache is not None:
+            cache[0][..., :t] = kt
+            cache[1][:, :, :t] = v
+        a = _attend(q, kt, v, self._causal(t, x.device, x.dtype) if t > 1 else None, p)
+        x = x + self.drop(self.out1(self._merge(a, t)))
+        return self._cross_mlp(x, cross, p)
+
+    def step(
+        self,
+        x: torch.Tensor,
+        cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
+        cache: tuple[torch.Tensor, torch.Tensor],
+        pos: int,
+        bias: torch.Tensor,
+    ) -> torch.Tensor:
+        """One token x (N, d) at sequence position ``pos``; ``bias`` (L_max,) masks cache rows > pos.
+
+        Works on 2D tensors throughout: decoding is a long chain of small ops, and dropping the
+        sequence axis saves a reshape or copy in most of them.
+        """
+        n, d = x.shape
+        qkv = self.qkv(self.ln1(x))
+        q = (qkv[:, :d] * (self.hd**-0.5)).view(n, self.g, self.r, self.hd)
+        kv = qkv[:, d:].view(n, 2, self.g, self.hd)
+        cache[0][..., pos] = kv[:, 0]
+        cache[1][:, :, pos] = kv[:, 1]
+        x = x + self.out1(_attend(q, cache[0], cache[1], bias, 0.0).view(n, d))
+        kt, v, cbias = cross
+        q = (self.q2(self.ln2(x)) * (self.hd**-0.5)).view(n, self.g, self.r, self.hd)
+        x = x + self.out2(_attend(q, kt, v, cbias, 0.0).view(n, d))
+        return x + self.mlp(self.ln3(x))
+
+    def _cross_mlp(
+        self, x: torch.Tensor, cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None], p: float
+    ) -> torch.Tensor:
+        t = x.shape[1]
+        kt, v, bias = cross
+        a = _attend(self._queries(self.q2(self.ln2(x))), kt, v, bias, p)
+        x = x + self.drop(self.out2(self._merge(a, t)))
+        return x + self.drop(self.mlp(self.ln3(x)))
+
+
+class TemporalModule(nn.Module):
+    """T(u_p, u_G): observed positions (N, obs_len, 2) -> future positions (N, pred_len, 2), normalised.
+
+    ``goal_channels`` is the channel count of ``z_hat`` (1 goal, or goal + waypoint) and
+    ``n_semantic`` that of the crop ``M`` (0 without the map). ``neighbour_len`` is the number
+    of observed rows of each neighbour, or 0 to build no social tokens. ``kv_heads`` (default
+    ``n_heads``, standard multi-head attention) key/value heads are shared by the query heads.
+    """
+
+    def __init__(
+        self,
+        obs_len: int,
+        pred_len: int,
+        grid: int,
+        goal_channels: int = 2,
+        n_semantic: int = 6,
+        neighbour_len: int = 0,
+        d_model: int = 64,
+        n_layers: int = 2,
+        n_heads: int = 4,
+        kv_heads: int | None = None,
+        patch_size: int = 8,
+        ff_mult: int = 4,
+        dropout: float = 0.0,
+    ):
+        super().__init__()
+        if grid % patch_size:
+            raise ValueError(f"patch_size {patch_size} must divide the grid {grid}")
+        if obs_len < 1 or pred_len < 1 or goal_channels < 1:
+            raise ValueError(
+                f"need obs_len, pred_len, goal_channels >= 1; got {obs_len, pred_len, goal_channels}"
+            )
+        self.obs_len, self.pred_len, self.grid = obs_len, pred_len, grid
+        self.goal_channels, self.n_semantic, self.neighbour_len = goal_channels, n_semantic, neighbour_len
+        self.d_model, self.n_heads = d_model, n_heads
+        self.kv_heads = n_heads if kv_heads is None else kv_heads
+        # Proj(Patch(Cat(z_hat, M))) split by linearity into a z_hat part and an M part, so the map
+        # part is computed once per agent and shared by all its samples
+        self.patch_goal = nn.Conv2d(goal_channels, d_model, kernel_size=patch_size, stride=patch_size)
+        self.patch_map = (
+            nn.Conv2d(n_semantic, d_model, kernel_size=patch_size, stride=patch_size, bias=False)
+            if n_semantic
+            else None
+        )
+        self.patch_pos = nn.Parameter(torch.zeros((grid // patch_size) ** 2, d_model))
+        self.social = (
+            nn.Sequential(
+                nn.Linear(3 * neighbour_len, d_model),
+                nn.GELU(),
+                nn.Linear(d_model, d_model),
+            )
+            if neighbour_len
+            else None
+        )
+        self.type_emb = nn.Embedding(3, d_model)
+        self.token = nn.Linear(4, d_model)  # (position, displacement from the previous row)
+        self.step_pos = nn.Parameter(torch.zeros(obs_len + pred_len, d_model))
+        self.blocks = nn.ModuleList(
+            _Block(d_model, n_heads, self.kv_heads, ff_mult, dropout) for _ in range(n_layers)
+        )
+        self.ln_f = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, 2)
+        nn.init.normal_(self.patch_pos, std=0.02)
+        nn.init.normal_(self.step_pos, std=0.02)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def memory(
+        self,
+        z_hat: torch.Tensor,
+        semantic: torch.Tensor | None = None,
+        neighbours: torch.Tensor | None = None,
+        neighbour_mask: torch.Tensor | None = None,
+    ) -> Memory:
+        """The memory of N = B * S sequences (S samples per agent, agent-major).
+
+        ``z_hat`` (N, goal_channels, G, G); ``semantic`` (B, n_semantic, G, G); ``neighbours``
+        (B, M, neighbour_len, 2) normalised like the trajectory, ``neighbour_mask`` (B, M,
+        neighbour_len) bool (True = valid row; None = all valid). Per-agent parts are computed
+        once and repeated over the S samples.
+        """
+        n = z_hat.shape[0]
+        for extra in (semantic, neighbours):
+            if extra is not None and n % extra.shape[0]:
+                raise ValueError(
+                    f"{n} sequences are not a whole number of samples per agent ({extra.shape[0]})"
+                )
+        tokens = self.patch_goal(z_hat).flatten(2).transpose(1, 2)  # (N, P, d)
+        b = n
+        if self.patch_map is not None:
+            if semantic is None:
+                raise ValueError("this temporal module was built with a semantic map but got none")
+            b = semantic.shape[0]
+            per_agent = self.patch_map(semantic.to(tokens.dtype)).flatten(2).transpose(1, 2)
+            tokens = tokens + per_agent.repeat_interleave(n // b, dim=0)
+        tokens = tokens + self.patch_pos + self.type_emb.weight[_TYPE_MAP]
+        if self.social is None or neighbours is None or neighbours.shape[1] == 0:
+            return Memory(tokens)
+        b, m, k = neighbours.shape[:3]
+        if k != self.neighbour_len:
+            raise ValueError(
+                f"neighbours must have {self.neighbour_len} rows each, got {tuple(neighbours.shape)}"
+            )
+        if neighbour_mask is None:
+            neighbour_mask = torch.ones(b, m, k, dtype=torch.bool, device=neighbours.device)
+        valid_rows = neighbour_mask[..., None].to(tokens.dtype)
+        rows = (neighbours.to(tokens.dtype) * valid_rows).flatten(2)
+        social = self.social(torch.cat([rows, valid_rows.flatten(2)], dim=-1))
+        social = social + self.type_emb.weight[_TYPE_NEIGHBOUR]  # (B, M, d)
+        map_valid = torch.ones(b, tokens.shape[1], dtype=torch.bool, device=tokens.device)
+        valid = torch.cat([map_valid, neighbour_mask.any(-1)], dim=1)
+        reps = n // b
+        tokens = torch.cat([tokens, social.repeat_interleave(reps, dim=0)], dim=1)
+        return Memory(tokens, valid.repeat_interleave(reps, dim=0))
+
+    def _embed(self, pos: torch.Tensor, prev: torch.Tensor, start: int) -> torch.Tensor:
+        t = pos.shape[1]
+        x = self.token(torch.cat([pos, pos - prev], dim=-1))
+        return x + self.step_pos[start : start + t] + self.type_emb.weight[_TYPE_SELF]
+
+    def forward(self, obs: torch.Tensor, future: torch.Tensor, memory: Memory) -> torch.Tensor:
+        """Teacher-forced one-step predictions (N, pred_len, 2): each from the true rows before it."""
+        if obs.shape[1] != self.obs_len or future.shape[1] != self.pred_len:
+            raise ValueError(
+                f"expected obs (N, {self.obs_len}, 2) and future (N, {self.pred_len}, 2), "
+                f"got {tuple(obs.shape)} and {tuple(future.shape)}"
+            )
+        seq = torch.cat([obs, future[:, :-1]], dim=1)
+        prev = torch.cat([seq[:, :1], seq[:, :-1]], dim=1)
+        x = self._embed(seq, prev, 0)
+        for block in self.blocks:
+            x = block(x, block.cross_kv(memory))
+        base = seq[:, self.obs_len - 1 :]
+        return base + self.head(self.ln_f(x[:, self.obs_len - 1 :]))
+
+    def generate(self, obs: torch.Tensor, memory: Memory) -> torch.Tensor:
+        """Autoregressive future (N, pred_len, 2), each step fed back, with a key/value cache."""
+        if obs.shape[1] != self.obs_len:
+            raise ValueError(f"expected obs (N, {self.obs_len}, 2), got {tuple(obs.shape)}")
+        n, length = obs.shape[0], self.obs_len + self.pred_len - 1
+        hd = self.d_model // self.n_heads
+        # zero-filled, not empty: masked rows still enter the products (times a zero weight)
+        caches = [
+            (obs.new_zeros(n, self.kv_heads, hd, length), obs.new_zeros(n, self.kv_heads, length, hd))
+            for _ in self.blocks
+        ]
+        crosses = [block.cross_kv(memory) for block in self.blocks]
+        x = self._embed(obs, torch.cat([obs[:, :1], obs[:, :-1]], dim=1), 0)
+        for block, cross, cache in zip(self.blocks, crosses, caches, strict=True):
+            x = block(x, cross, cache)
+        # biases[i] lets a step at position i see cache rows 0..i
+        biases = torch.full((length, length), _NEG_INF, dtype=obs.dtype, device=obs.device).triu(1)
+        prev = obs[:, -1]
+        pos = prev + self.head(self.ln_f(x[:, -1]))
+        out = [pos]
+        self_type = self.type_emb.weight[_TYPE_SELF]
+        for step in range(self.obs_len, length):
+            x = self.token(torch.cat([pos, pos - prev], dim=-1)) + (self.step_pos[step] + self_type)
+            for block, cross, cache in zip(self.blocks, crosses, caches, strict=True):
+                x = block.step(x, cross, cache, step, biases[step])
+            prev, pos = pos, pos + self.head(self.ln_f(x))
+            out.append(pos)
+        return torch.stack(out, dim=1)

@@ -1,0 +1,105 @@
+"""Di-Long training loop, checkpoints, resume, DDP, and the served predictor, on tiny real runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from predictors.dilong.training import TrainConfig, load_checkpoint, resolve_config, train
+
+TINY_MODEL = {
+    "unet_encoder": [4, 4, 8, 8, 8],
+    "unet_decoder": [8, 8, 8, 4, 4],
+    "unet_centre": 8,
+    "d_model": 16,
+    "n_layers": 1,
+    "n_heads": 2,
+    "ttst_draws": 500,
+}
+TINY_CROP = {"grid": 32, "meters_per_cell": 2.0}
+
+
+def _config(out: Path, data_root: Path, epochs: int) -> TrainConfig:
+    explicit = {"epochs": epochs, "batch_size": 8}
+    cfg = TrainConfig(out=str(out), data_root=str(data_root), max_train_windows=16, val_max_windows=8,
+                      val_samples=5, model=TINY_MODEL, crop=TINY_CROP, seed=3, **explicit)  # fmt: skip
+    return resolve_config(cfg, explicit)
+
+
+def test_train_writes_metrics_checkpoints_and_config(
+    tmp_path: Path, data_root: Path, cache_dir: Path
+) -> None:
+    out = train(_config(tmp_path / "run", data_root, epochs=2), progress=False)
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 3 and "val_fde_m" in rows[0] and "goal_distill" in rows[0]
+    assert (out / "config.json").is_file() and (out / "best.pt").is_file()
+    payload = load_checkpoint(out / "last.pt")
+    assert payload["epoch"] == 1 and payload["fps"] == 1.0
+    assert not list(out.glob("*.tmp*"))  # atomic writes leave no temp files
+
+
+def test_resume_matches_an_uninterrupted_run(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
+    straight = train(_config(tmp_path / "a", data_root, epochs=2), progress=False)
+    train(_config(tmp_path / "b", data_root, epochs=1), progress=False)
+    resumed = train(_config(tmp_path / "b", data_root, epochs=2), resume=True, progress=False)
+    a = load_checkpoint(straight / "last.pt")["model"]
+    b = load_checkpoint(resumed / "last.pt")["model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_resume_refuses_another_model(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
+    train(_config(tmp_path / "c", data_root, epochs=1), progress=False)
+    other = _config(tmp_path / "c", data_root, epochs=2)
+    other.model = {**TINY_MODEL, "d_model": 32}
+    with pytest.raises(ValueError, match="another model config"):
+        train(other, resume=True, progress=False)
+
+
+def test_served_predictor_round_trip_and_errors(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
+    from predictors.dilong.serving import DiLongPredictor
+    from predictors.protocol import PredictionRequest
+    from predictors.registry import make_predictor
+
+    out = train(_config(tmp_path / "d", data_root, epochs=1), progress=False)
+    pred = make_predictor("dilong", checkpoint=str(out / "best.pt"))
+    again = DiLongPredictor(out / "best.pt")
+    history = np.cumsum(np.full((6, 5, 2), 1.2), axis=1) + np.arange(6)[:, None, None] * 3.0
+    req = PredictionRequest(history)
+    a = pred.predict(req, 4, np.random.default_rng(1)).samples
+    b = again.predict(req, 4, np.random.default_rng(1)).samples
+    assert a.shape == (6, 4, 30, 2) and np.isfinite(a).all()
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, pred.predict(req, 4, np.random.default_rng(2)).samples)
+    with pytest.raises(ValueError, match="trained for fps 1 with 5 \\+ 30 steps"):
+        DiLongPredictor(out / "best.pt", fps=2.5)
+    with pytest.raises(ValueError, match="history"):
+        pred.predict(PredictionRequest(history[:, :3]), 4, np.random.default_rng(0))
+    bogus = tmp_path / "bogus.pt"
+    torch.save({"weights": 1}, bogus)
+    with pytest.raises(ValueError, match="not a Di-Long checkpoint"):
+        DiLongPredictor(bogus)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        DiLongPredictor(tmp_path / "missing.pt")
+
+
+def test_ddp_two_cpu_processes(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
+    import json
+
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517"]
+    cmd += ["-m", "dilong_env.cli", "predict", "train", "--data-root", str(data_root)]
+    cmd += ["--out", str(tmp_path / "ddp"), "--epochs", "1", "--batch-size", "4", "--quiet"]
+    cmd += ["--max-train-windows", "16", "--val-max-windows", "4"]
+    cmd += ["--model-overrides", json.dumps(TINY_MODEL), "--crop-overrides", json.dumps(TINY_CROP)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    payload = load_checkpoint(tmp_path / "ddp" / "last.pt")
+    assert payload["epoch"] == 0
