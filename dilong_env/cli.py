@@ -220,6 +220,96 @@ def cmd_env_video(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- agents
+def cmd_agent_train(args: argparse.Namespace) -> int:
+    from agents.training import TrainConfig, train
+
+    config = TrainConfig(
+        algo=args.algo,
+        forecast=args.forecast,
+        scenes=args.scenes,
+        eval_episodes=str(args.eval_episodes) if args.eval_episodes else None,
+        n_envs=args.n_envs,
+        total_steps=args.steps,
+        seed=args.seed,
+        out=str(args.out) if args.out else None,
+        data_root=args.data_root,
+        env_config=_json_arg(args.env_config, "--env-config"),
+    )
+    out = train(config, progress=not args.quiet)
+    print(f"model, logs and stats in {out}")
+    return 0
+
+
+def _policy(spec: str, forecast: str):
+    from agents.planners import POLICIES, make_policy
+
+    if spec in POLICIES:
+        return make_policy(spec)
+    path = Path(spec)
+    if path.suffix == ".zip" or path.is_dir():
+        from agents.training import SB3Policy
+
+        if not (path.is_file() or (path / "model.zip").is_file()):
+            raise FileNotFoundError(f"trained policy {path} does not exist")
+        return SB3Policy.from_path(path)
+    raise ValueError(f"unknown policy {spec!r}; expected one of {sorted(POLICIES)} or a trained model .zip")
+
+
+def cmd_agent_eval(args: argparse.Namespace) -> int:
+    from agents.evaluation import aggregate, run_episodes, write_results
+    from dilong_env.env import DiLongCrowdEnv
+    from dilong_env.episodes import read_manifest
+
+    episodes = read_manifest(args.episodes)
+    scenes = sorted({e.scene for e in episodes})
+    config = {"scene": scenes, "data_root": args.data_root, "mode": args.mode}
+    if args.forecast == "none":
+        config |= {"predictor": "none", "observation": {"type": "kinematics"}}
+    else:
+        config["predictor"] = args.forecast
+    if args.checkpoint:
+        config["predictor_kwargs"] = {"checkpoint": str(args.checkpoint)}
+    config = _merge_overrides(config, _json_arg(args.env_config, "--env-config"))
+    policy = _policy(args.policy, args.forecast)
+    if hasattr(policy, "model"):
+        # a trained policy sees observations shaped as in training: take its run's env overrides
+        from agents.training import _model_path, _run_config
+
+        run = _run_config(_model_path(args.policy)) or {}
+        trained = run.get("config", {}).get("env_config", {})
+        config = _merge_overrides(
+            config, {k: v for k, v in trained.items() if k in ("observation", "action")}
+        )
+    env = DiLongCrowdEnv(config=config)
+    records = run_episodes(env, policy, episodes, seed=args.seed, progress=not args.quiet)
+    agg = aggregate(records, seed=args.seed)
+    agg |= {
+        "policy": args.policy,
+        "forecast": args.forecast,
+        "episodes": str(args.episodes),
+        "mode": args.mode,
+    }
+    out = args.json or Path(args.episodes).with_suffix(f".{Path(args.policy).stem}-{args.forecast}.json")
+    write_results(records, agg, out.with_suffix(".jsonl"), out)
+    rows = []
+    keys = ["success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length"]
+    for key in [*keys, "min_distance", "personal_share", "jerk"]:
+        ci = agg.get(f"{key}_ci")
+        rows.append([key, agg.get(key), "-" if ci is None else f"[{ci[0]:.3g}, {ci[1]:.3g}]"])
+    print(f"{args.policy} with {args.forecast} forecasts on {len(episodes)} episodes ({', '.join(scenes)})")
+    print(format_table(["metric", "value", "95% CI"], rows))
+    print(f"wrote {out} and {out.with_suffix('.jsonl')}")
+    return 0
+
+
+def _merge_overrides(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge_overrides(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 # --------------------------------------------------------------------------- demo
 def cmd_demo(args: argparse.Namespace) -> int:
     from predictors.data.summary import scene_summary
@@ -346,6 +436,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="video file (.mp4)")
     p.add_argument("--png", type=Path, default=None, help="also save the middle frame as a PNG")
     p.set_defaults(func=cmd_env_video)
+
+    agent = sub.add_parser("agent", help="navigation policies").add_subparsers(dest="action", required=True)
+    p = agent.add_parser("train", help="train an SB3 policy on forecast-aware observations")
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    p.add_argument("--forecast", choices=["none", "cv", "cv-sampled", "oracle", "dilong"], default="cv")
+    p.add_argument("--scenes", nargs="+", default=["synthetic:plaza"], help="training scene ids or globs")
+    p.add_argument(
+        "--eval-episodes", type=Path, default=None, help="held-apart manifest (default: generated)"
+    )
+    p.add_argument("--n-envs", type=int, default=1, help="SubprocVecEnv workers (1: DummyVecEnv)")
+    p.add_argument("--steps", type=int, default=200_000, help="total env steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--out", type=Path, default=None, help="run folder (default: runs/<algo>-<forecast>-seed<S>)"
+    )
+    p.add_argument("--env-config", default=None, help="env config overrides as JSON")
+    _add_data_root(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_agent_train)
+    p = agent.add_parser(
+        "eval", help="run a policy on a fixed episode manifest; per-episode JSONL + aggregate"
+    )
+    p.add_argument("--policy", required=True, help="goal, social-force, forecast-mpc or a trained model .zip")
+    p.add_argument(
+        "--forecast", choices=["none", "cv", "cv-sampled", "linear", "oracle", "dilong"], default="cv"
+    )
+    p.add_argument("--checkpoint", type=Path, default=None, help="Di-Long checkpoint for --forecast dilong")
+    p.add_argument("--episodes", type=Path, required=True, help="episode manifest (dilong env episodes)")
+    p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--env-config", default=None, help="env config overrides as JSON")
+    p.add_argument("--json", type=Path, default=None, help="aggregate JSON (the JSONL goes beside it)")
+    _add_data_root(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_agent_eval)
 
     p = sub.add_parser("demo", help="the main job on the embedded scene (no data needed)")
     p.add_argument("--seed", type=int, default=0, help="seed of the embedded scene")

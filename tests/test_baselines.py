@@ -279,16 +279,19 @@ def test_unknown_name_lists_available() -> None:
         make_predictor("nope")
 
 
-def test_dilong_hook_errors_clearly_until_registered() -> None:
-    if "dilong" in available_predictors():
-        pytest.skip("dilong is registered in this checkout")
-    try:
-        import predictors.dilong.serving  # noqa: F401
-    except ModuleNotFoundError:
-        with pytest.raises(ValueError, match="predictor 'dilong' is not available"):
-            make_predictor("dilong")
+def test_dilong_is_registered_lazily_and_needs_a_checkpoint(tmp_path) -> None:
+    # the registry imports predictors.dilong.serving on first request; without a shipped or
+    # given checkpoint the error says how to get one
+    from predictors.dilong import serving
+
+    if serving.DEFAULT_CHECKPOINT.is_file():
+        assert make_predictor("dilong").name == "dilong"
     else:
-        pytest.skip("predictors.dilong.serving exists")
+        with pytest.raises(FileNotFoundError, match="dilong predict train"):
+            make_predictor("dilong")
+    assert "dilong" in available_predictors()
+    with pytest.raises(FileNotFoundError, match="check the path"):
+        make_predictor("dilong", checkpoint=str(tmp_path / "nope.pt"))
 
 
 def test_make_predictor_with_setting_and_kwargs() -> None:

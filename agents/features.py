@@ -1,0 +1,141 @@
+"""`CrowdFeaturesExtractor`: a permutation-invariant SB3 features extractor for DiLong-Crowd observations.
+
+The env's observation is a flat Dict (see `dilong_env.observations`); the extractor recovers the
+logical shapes from the space alone (N from ``agents_mask``, the per-agent width from ``agents``,
+S from ``forecast_weights``, H from ``forecast``), so one class serves every (N, S, H) and the
+``kinematics`` observation (no forecast keys). Architecture, for a batch of B observations::
+
+    robot (B, 7) ------------------------------------> robot MLP ------------> r (B, robot_dim)
+    agents (B, N, 10) ---------------------------\\
+    forecast (B, N, S, H, 2) -> trajectory MLP    +-> agent MLP (shared) ----> e (B, N, agent_dim)
+       (per sample, H*2 -> forecast_dim), then   /
+       summed over S with forecast_weights -----/
+    e -> masked mean over agents (B, agent_dim), masked max over agents (B, agent_dim)
+    [r, mean, max, n_agents / N] -> Linear + ReLU -> features (B, features_dim)
+
+Mean and max pooling make the output invariant to the order of the agents; padded agents
+(``agents_mask`` 0) are excluded with ``torch.where`` rather than multiplied by zero, so even
+non-finite values in padded rows cannot leak in. With no agent at all both pools are zero (no
+NaN) and the count feature tells the policy the scene is empty. Positions (goal offset, goal
+distance, agent offsets, forecast offsets) are divided by ``distance_scale`` metres to keep the
+inputs near unit scale; velocities, classes and heading are used as they are. Forecasts enter as
+offsets from the robot (as observed) and as displacements from the agent's current position, so
+the trajectory MLP sees the motion pattern independently of where the agent stands.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+ROBOT_DIM = 7  # goal offset (2), goal distance, velocity (2), cos/sin heading
+AGENT_DIM = 10  # offset (2), velocity (2), class one-hot (6)
+REQUIRED_KEYS = ("robot", "agents", "agents_mask")
+FORECAST_KEYS = ("forecast", "forecast_weights")
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(sizes):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+def infer_crowd_shapes(
+    observation_space: gym.spaces.Dict, n_agents: int | None = None
+) -> dict[str, int | None]:
+    """N, the per-agent width, S and H (None without forecasts) from a flat observation space."""
+    spaces = observation_space.spaces
+    missing = [k for k in REQUIRED_KEYS if k not in spaces]
+    if missing:
+        raise ValueError(f"observation space lacks {missing}; expected a DiLong-Crowd Dict observation")
+    size = {k: int(spaces[k].shape[-1]) if len(spaces[k].shape) == 1 else None for k in spaces}
+    bad = [k for k in (*REQUIRED_KEYS, *FORECAST_KEYS) if k in spaces and size[k] is None]
+    if bad:
+        raise ValueError(f"observation keys {bad} must be flat 1-D Boxes (the env's format)")
+    n = size["agents_mask"]
+    if n_agents is not None and n_agents != n:
+        raise ValueError(f"n_agents={n_agents} but the observation's agents_mask has {n} entries")
+    if n < 1 or size["agents"] % n:
+        raise ValueError(f"agents has {size['agents']} values, not a multiple of N={n}")
+    if size["robot"] != ROBOT_DIM:
+        raise ValueError(f"robot has {size['robot']} values, expected {ROBOT_DIM}")
+    has_forecast = [k in spaces for k in FORECAST_KEYS]
+    if any(has_forecast) and not all(has_forecast):
+        raise ValueError(f"observation has only one of {FORECAST_KEYS}; expected both or neither")
+    s = h = None
+    if all(has_forecast):
+        if size["forecast_weights"] % n:
+            raise ValueError(f"forecast_weights has {size['forecast_weights']} values, not N*S for N={n}")
+        s = size["forecast_weights"] // n
+        if size["forecast"] % (n * s * 2):
+            raise ValueError(f"forecast has {size['forecast']} values, not N*S*H*2 for N={n}, S={s}")
+        h = size["forecast"] // (n * s * 2)
+    return {"n_agents": n, "agent_dim": size["agents"] // n, "samples": s, "horizon": h}
+
+
+class CrowdFeaturesExtractor(BaseFeaturesExtractor):
+    """Robot MLP + shared per-agent encoder (state, weighted forecast summary) + masked mean/max pool."""
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Dict,
+        features_dim: int = 128,
+        n_agents: int | None = None,
+        robot_dim: int = 64,
+        agent_dim: int = 64,
+        forecast_dim: int = 32,
+        distance_scale: float = 10.0,
+    ):
+        super().__init__(observation_space, features_dim)
+        shapes = infer_crowd_shapes(observation_space, n_agents)
+        self.n_agents = int(shapes["n_agents"])
+        self.agent_width = int(shapes["agent_dim"])
+        self.samples = shapes["samples"]
+        self.horizon = shapes["horizon"]
+        self.has_forecast = self.samples is not None
+        self.distance_scale = float(distance_scale)
+        self.robot_net = _mlp([ROBOT_DIM, robot_dim, robot_dim])
+        agent_in = self.agent_width
+        if self.has_forecast:
+            # each sample as (offset from robot, displacement from the agent's current position)
+            self.forecast_net = _mlp([self.horizon * 4, forecast_dim, forecast_dim])
+            agent_in += forecast_dim
+        self.agent_net = _mlp([agent_in, agent_dim, agent_dim])
+        self.head = _mlp([robot_dim + 2 * agent_dim + 1, features_dim])
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        """Features (B, features_dim) of a batch of flat observations."""
+        n, scale = self.n_agents, self.distance_scale
+        robot = observations["robot"].float()
+        batch = robot.shape[0]
+        robot = th.cat([robot[:, :3] / scale, robot[:, 3:]], dim=1)
+        mask = observations["agents_mask"].reshape(batch, n) > 0.5
+        # padded rows are zeroed before any layer, so whatever they hold (even inf/NaN) never reaches
+        # the output or the parameter gradients
+        agents = observations["agents"].float().reshape(batch, n, self.agent_width)
+        agents = th.where(mask[..., None], agents, th.zeros_like(agents))
+        offsets = agents[..., :2] / scale
+        parts = [offsets, agents[..., 2:]]
+        if self.has_forecast:
+            s, h = self.samples, self.horizon
+            fc = observations["forecast"].float().reshape(batch, n, s, h, 2)
+            fc = th.where(mask[:, :, None, None, None], fc, th.zeros_like(fc)) / scale
+            displacement = fc - offsets[:, :, None, None, :]
+            traj = th.cat([fc, displacement], dim=-1).reshape(batch, n, s, h * 4)
+            weights = observations["forecast_weights"].float().reshape(batch, n, s)
+            weights = th.where(mask[..., None], weights, th.zeros_like(weights))
+            summary = (self.forecast_net(traj) * weights[..., None]).sum(dim=2)
+            parts.append(summary)
+        per_agent = th.cat(parts, dim=-1)
+        emb = self.agent_net(per_agent)
+        keep = mask[..., None]
+        count = mask.sum(dim=1, keepdim=True).float()
+        mean = th.where(keep, emb, th.zeros_like(emb)).sum(dim=1) / count.clamp(min=1.0)
+        masked = th.where(keep, emb, th.full_like(emb, -1e9))
+        peak = th.where(count > 0, masked.max(dim=1).values, th.zeros_like(mean))
+        return self.head(th.cat([self.robot_net(robot), mean, peak, count / n], dim=1))

@@ -1,0 +1,268 @@
+"""SB3 agents: the crowd features extractor, manifest replay, PPO/SAC training, reloading and the adapter."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from agents.features import CrowdFeaturesExtractor, infer_crowd_shapes
+from agents.training import (
+    ENV_NAME,
+    ManifestEpisodes,
+    SB3Policy,
+    TrainConfig,
+    build_model,
+    generate_eval_episodes,
+    load_policy,
+    make_env_config,
+    make_vec_env,
+    scene_split,
+    train,
+)
+from dilong_env.config import DEFAULT_CONFIG, merge_config
+from dilong_env.episodes import read_manifest
+from dilong_env.observations import make_observation_type
+
+# no forecast cache on disk, short episodes: keeps every env here fast and side-effect free
+FAST_ENV = {"forecast": {"cache": False}, "episode": {"max_time": 12.0}}
+TINY = {"features_dim": 16, "robot_dim": 8, "agent_dim": 8, "forecast_dim": 8, "net_arch": [16]}
+
+
+def _space(n: int, s: int, h: int, kind: str = "forecast") -> gym.spaces.Dict:
+    cfg = merge_config(
+        DEFAULT_CONFIG["observation"], {"type": kind, "n_agents": n, "samples": s, "horizon_steps": h}
+    )
+    return make_observation_type(cfg).space
+
+
+def _batch(space: gym.spaces.Dict, n_real: list[int], seed: int = 0) -> dict[str, th.Tensor]:
+    """Random observations with the first n_real[b] agents real and the rest zero padding."""
+    shapes = infer_crowd_shapes(space)
+    n = shapes["n_agents"]
+    g = th.Generator().manual_seed(seed)
+    b = len(n_real)
+    mask = (th.arange(n)[None, :] < th.tensor(n_real)[:, None]).float()
+    obs = {"robot": th.randn(b, 7, generator=g), "agents_mask": mask}
+    obs["agents"] = (th.randn(b, n, 10, generator=g) * mask[..., None]).reshape(b, -1)
+    if "forecast" in space.spaces:
+        s, h = shapes["samples"], shapes["horizon"]
+        obs["forecast"] = (th.randn(b, n, s, h, 2, generator=g) * 5 * mask[..., None, None, None]).reshape(
+            b, -1
+        )
+        w = th.rand(b, n, s, generator=g)
+        obs["forecast_weights"] = (w / w.sum(-1, keepdim=True) * mask[..., None]).reshape(b, -1)
+    return obs
+
+
+def _per_agent(obs: dict[str, th.Tensor], n: int, fn) -> dict[str, th.Tensor]:
+    """Apply ``fn`` to the (B, N, ...) view of every per-agent key."""
+    out = dict(obs)
+    for key in ("agents", "agents_mask", "forecast", "forecast_weights"):
+        if key in obs:
+            b = obs[key].shape[0]
+            out[key] = fn(obs[key].reshape(b, n, -1).clone()).reshape(b, -1)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("n", "s", "h", "kind"), [(8, 5, 30, "forecast"), (3, 2, 7, "forecast"), (5, 1, 1, "kinematics")]
+)
+def test_extractor_shape_and_permutation_invariance(n: int, s: int, h: int, kind: str) -> None:
+    th.manual_seed(0)
+    space = _space(n, s, h, kind)
+    ext = CrowdFeaturesExtractor(space, features_dim=24, n_agents=n)
+    assert ext.has_forecast == (kind == "forecast")
+    if kind == "forecast":
+        assert (ext.samples, ext.horizon) == (s, h)
+    obs = _batch(space, [n, max(1, n - 1)])
+    out = ext(obs)
+    assert out.shape == (2, 24)
+    perm = th.randperm(n, generator=th.Generator().manual_seed(1))
+    permuted = _per_agent(obs, n, lambda x: x[:, perm])
+    assert th.allclose(ext(permuted), out, atol=1e-5)
+
+
+def test_extractor_ignores_padding_and_handles_no_agents() -> None:
+    th.manual_seed(0)
+    n = 6
+    space = _space(n, 4, 9)
+    ext = CrowdFeaturesExtractor(space, features_dim=16)
+    obs = _batch(space, [3, 0])
+    out = ext(obs)
+    assert th.isfinite(out).all()
+
+    def scribble(x: th.Tensor) -> th.Tensor:
+        x[:, 3:] = th.randn_like(x[:, 3:]) * 100  # masked rows only; the mask itself is rewritten to 0
+        return x
+
+    noisy = _per_agent(obs, n, scribble)
+    noisy["agents_mask"] = obs["agents_mask"]
+    assert th.equal(ext(noisy), out)
+    inf = _per_agent(obs, n, lambda x: x.index_fill_(1, th.arange(3, n), float("inf")))
+    inf["agents_mask"] = obs["agents_mask"]
+    assert th.equal(ext(inf), out)
+    # gradients stay finite through padded non-finite rows
+    ext(inf).sum().backward()
+    assert all(th.isfinite(p.grad).all() for p in ext.parameters() if p.grad is not None)
+
+
+def test_infer_shapes_rejects_inconsistent_spaces() -> None:
+    space = _space(4, 3, 5)
+    assert infer_crowd_shapes(space) == {"n_agents": 4, "agent_dim": 10, "samples": 3, "horizon": 5}
+    with pytest.raises(ValueError, match="n_agents=5"):
+        infer_crowd_shapes(space, n_agents=5)
+    partial = gym.spaces.Dict({k: v for k, v in space.spaces.items() if k != "forecast_weights"})
+    with pytest.raises(ValueError, match="only one of"):
+        infer_crowd_shapes(partial)
+
+
+def test_manifest_episodes_cycle_in_order() -> None:
+    config = TrainConfig(forecast="none", env_config=FAST_ENV)
+    env_config = make_env_config(config, ["synthetic:plaza-5"])
+    episodes = generate_eval_episodes(env_config, 3, seed=0)
+    assert len({(e.start_time, e.replaced_agent) for e in episodes}) == 3
+    env = ManifestEpisodes(gym.make(ENV_NAME, config=env_config), [e.to_dict() for e in episodes])
+    seen = []
+    for _ in range(4):
+        env.reset(seed=0)
+        seen.append(env.unwrapped.episode)
+    assert seen == [episodes[0], episodes[1], episodes[2], episodes[0]]
+    env.reset(options={"episode": episodes[2]})  # an explicit episode wins and does not advance
+    assert env.unwrapped.episode == episodes[2] and env.cursor == 1
+    env.rewind()
+    env.reset()
+    assert env.unwrapped.episode == episodes[0]
+
+
+def test_train_config_validation_and_split() -> None:
+    assert scene_split("synthetic") == (["synthetic:plaza"], ["synthetic:plaza-5"])
+    with pytest.raises(ValueError, match="algo"):
+        TrainConfig(algo="dqn")
+    with pytest.raises(ValueError, match="env_config may not set"):
+        TrainConfig(env_config={"predictor": "cv"})
+    with pytest.raises(ValueError, match="contradicts"):
+        TrainConfig(forecast="none", env_config={"observation": {"type": "forecast"}})
+    cfg = make_env_config(TrainConfig(forecast="none"), ["synthetic:plaza"])
+    assert cfg["predictor"] == "none" and cfg["observation"]["type"] == "kinematics"
+    data = json.loads(json.dumps(TrainConfig(algo="sac").to_dict()))
+    assert TrainConfig.from_dict(data) == TrainConfig(algo="sac")
+
+
+def test_eval_scenes_must_be_held_apart(tmp_path) -> None:
+    config = TrainConfig(eval_scenes=["synthetic:plaza"], env_config=FAST_ENV, out=str(tmp_path))
+    with pytest.raises(ValueError, match="also training scenes"):
+        train(config, progress=False)
+
+
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ppo") / "run"
+    config = TrainConfig(
+        algo="ppo",
+        forecast="cv",
+        n_eval_episodes=2,
+        eval_freq=256,
+        checkpoint_freq=256,
+        total_steps=256,
+        n_steps=128,
+        batch_size=64,
+        n_epochs=2,
+        env_config=FAST_ENV,
+        out=str(out),
+        **TINY,
+    )
+    return train(config, progress=False)
+
+
+def test_ppo_training_writes_a_run(ppo_run) -> None:
+    files = {p.relative_to(ppo_run).as_posix() for p in ppo_run.rglob("*") if p.is_file()}
+    expected = {
+        "model.zip",
+        "train_config.json",
+        "eval_episodes.json",
+        "train_stats.json",
+        "logs/progress.csv",
+    }
+    assert expected <= files
+    assert "eval/evaluations.npz" in files and "best/best_model.zip" in files
+    assert "checkpoints/model_256_steps.zip" in files
+    stats = json.loads((ppo_run / "train_stats.json").read_text())
+    assert stats["total_timesteps"] == 256 and stats["env_steps_per_second"] > 0
+    run = json.loads((ppo_run / "train_config.json").read_text())
+    assert run["eval_scenes"] == ["synthetic:plaza-5"] and run["train_scenes"] == ["synthetic:plaza"]
+    episodes = read_manifest(ppo_run / "eval_episodes.json")
+    assert len(episodes) == 2 and all(e.scene == "synthetic:plaza-5" for e in episodes)
+    evaluations = np.load(ppo_run / "eval" / "evaluations.npz")
+    assert evaluations["results"].shape == (1, 2)
+
+
+def test_sb3_policy_runs_through_the_evaluator(ppo_run) -> None:
+    from agents.evaluation import run_episodes
+
+    policy = SB3Policy.from_path(ppo_run)
+    assert policy.name == "ppo-cv"
+    run = json.loads((ppo_run / "train_config.json").read_text())
+    env = gym.make(ENV_NAME, config=run["eval_env_config"])
+    obs, _ = env.reset(seed=0)
+    policy.reset(env)
+    action = policy.act(obs, env)
+    assert action.shape == (2,) and env.action_space.contains(action)
+    records = run_episodes(env, policy, read_manifest(ppo_run / "eval_episodes.json")[:1], progress=False)
+    assert records[0]["policy"] == "ppo-cv" and records[0]["steps"] > 0
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_saved_model_reloads_with_identical_actions(algo: str, tmp_path) -> None:
+    config = TrainConfig(
+        algo=algo, n_steps=32, batch_size=16, n_epochs=1, learning_starts=16, env_config=FAST_ENV, **TINY
+    )
+    env_config = make_env_config(config, ["synthetic:plaza"])
+    venv = make_vec_env(env_config, 1)
+    model = build_model(config, venv)
+    model.learn(48)
+    obs = [venv.reset()]
+    for _ in range(5):
+        obs.append(venv.step(np.array([venv.action_space.sample()]))[0])
+    venv.close()
+    batch = {k: np.concatenate([o[k] for o in obs]) for k in obs[0]}
+    before, _ = model.predict(batch, deterministic=True)
+    model.save(tmp_path / "model.zip")
+    loaded = load_policy(tmp_path / "model.zip", device="cpu")
+    assert type(loaded) is type(model)
+    after, _ = loaded.predict(batch, deterministic=True)
+    np.testing.assert_array_equal(before, after)
+
+
+def test_kinematics_policy_accepts_forecast_observations() -> None:
+    config = TrainConfig(forecast="none", env_config=FAST_ENV, **TINY)
+    kin_env = DummyVecEnv([lambda: gym.make(ENV_NAME, config=make_env_config(config, ["synthetic:plaza"]))])
+    policy = SB3Policy(build_model(config, kin_env), name="ppo-none")
+    kin_env.close()
+    fc_env = gym.make(ENV_NAME, config=make_env_config(TrainConfig(env_config=FAST_ENV), ["synthetic:plaza"]))
+    obs, _ = fc_env.reset(seed=0)
+    policy.reset(fc_env)
+    assert policy.act(obs, fc_env).shape == (2,)
+    small = gym.make(ENV_NAME, config={**FAST_ENV, "observation": {"type": "kinematics", "n_agents": 3}})
+    with pytest.raises(ValueError, match="expects observation shapes"):
+        policy.reset(small)
+
+
+def test_subprocess_vec_env_with_forkserver() -> None:
+    config = TrainConfig(forecast="none", env_config=FAST_ENV)
+    venv = make_vec_env(make_env_config(config, ["synthetic:plaza"]), 2, start_method="forkserver")
+    try:
+        venv.seed(0)
+        obs = venv.reset()
+        assert obs["agents"].shape == (2, 80) and "forecast" not in obs
+        finished = []
+        for _ in range(70):  # episodes last at most 12 s = 60 steps
+            obs, _, dones, infos = venv.step(np.zeros((2, 2), np.float32))
+            finished += [info for info, done in zip(infos, dones, strict=True) if done]
+        assert finished and all("episode" in i and "is_success" in i for i in finished)
+    finally:
+        venv.close()
