@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -312,34 +311,9 @@ def _merge_overrides(base: dict, extra: dict) -> dict:
 
 # --------------------------------------------------------------------------- demo
 def cmd_demo(args: argparse.Namespace) -> int:
-    from predictors.data.summary import scene_summary
-    from predictors.data.synthetic import make_plaza_scene
+    from benchmarks.demo import run_demo
 
-    t0 = time.perf_counter()
-    scene = make_plaza_scene(seed=args.seed)
-    built = time.perf_counter() - t0
-    s = scene_summary(scene)
-    width, height = scene.extent_m
-    print(f"embedded scene {scene.scene_id}: {width:.1f} m x {height:.1f} m, built in {built:.2f} s")
-    rows = [
-        ["agents by class", ", ".join(f"{k} {v}" for k, v in s["agents_by_class"].items())],
-        ["pedestrian tracks", s["pedestrian_tracks"]],
-        ["duration", f"{s['duration_s']:.0f} s at {s['fps']:g} fps"],
-        ["long-term windows (1 fps, 5+30)", s["windows_long"]],
-        ["short-term windows (2.5 fps, 8+12)", s["windows_short"]],
-        ["metres per pixel", s["meters_per_pixel"]],
-    ]
-    print(format_table(["", "value"], rows))
-    if args.out:
-        import cv2
-
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        from predictors.atomic import atomic_path
-
-        with atomic_path(out / "embedded_scene.png", suffix=".png") as tmp:
-            cv2.imwrite(str(tmp), scene.reference_image)
-        print(f"wrote {out / 'embedded_scene.png'}")
+    run_demo(args.out, data_root=args.data_root, seed=args.seed, episodes=args.episodes)
     return 0
 
 
@@ -371,7 +345,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint", default=None, help="model weights (dilong) or fitted parameters (cv-sampled)"
     )
-    p.add_argument("--dataset", default="sdd", choices=["sdd", "ind"], help="sdd = the processed SDD splits")
+    p.add_argument(
+        "--dataset",
+        default="sdd",
+        choices=["sdd", "ind", "synthetic"],
+        help="sdd = the processed SDD splits; synthetic = the embedded plaza (no data needed)",
+    )
     p.add_argument(
         "--setting", default="long", choices=["long", "short"], help="long: 1 fps 5+30; short: 2.5 fps 8+12"
     )
@@ -473,8 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_agent_eval)
 
     p = sub.add_parser("demo", help="the main job on the embedded scene (no data needed)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the embedded scene")
-    p.add_argument("--out", type=Path, default=None, help="folder for the demo's files (images, results)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes")
+    p.add_argument("--episodes", type=int, default=6, help="held-apart episodes per planner")
+    p.add_argument("--out", type=Path, default=Path("results/demo"), help="folder for the demo's files")
+    _add_data_root(p)
     p.set_defaults(func=cmd_demo)
     return parser
 

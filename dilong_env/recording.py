@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -17,24 +18,29 @@ POLICIES = ("goal", "random")
 def record_episode(
     env: DiLongCrowdEnv,
     out: str | Path,
-    policy: str = "goal",
+    policy: str | Any = "goal",
     seed: int = 0,
     episode: Episode | None = None,
     max_steps: int | None = None,
     still: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
-    """Roll out ``policy`` ("goal": straight to the goal; "random") and write frames to ``out``.
+    """Roll out ``policy`` and write frames to ``out``.
+
+    ``policy`` is "goal" (straight to the goal), "random", or any object with ``reset(env)`` and
+    ``act(obs, env)`` (the planners of `agents.planners`, trained SB3 policies).
 
     Returns the final step's info (the episode summary). ``still`` also saves the middle frame
     as a PNG (the README's picture).
     """
-    if policy not in POLICIES:
-        raise ValueError(f"unknown policy {policy!r}; expected one of {POLICIES}")
+    if isinstance(policy, str) and policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; expected one of {POLICIES} or a policy object")
     if env.render_mode != "rgb_array":
         raise ValueError("record_episode needs an env made with render_mode='rgb_array'")
     rng = np.random.default_rng(seed)
-    env.reset(seed=seed, options={"episode": episode} if episode is not None else None)
+    obs, _ = env.reset(seed=seed, options={"episode": episode} if episode is not None else None)
+    if not isinstance(policy, str):
+        policy.reset(env)
     limit = max_steps or int(np.ceil(env.episode.time_limit / env.dt)) + 1
     frames_seen = 0
     first = env.render()
@@ -43,8 +49,13 @@ def record_episode(
     with VideoWriter(out, env.metadata["render_fps"], (first.shape[1], first.shape[0])) as video:
         video.write(first)
         for _ in tqdm(range(limit), desc="recording", unit="step", disable=not progress):
-            action = env.goal_action() if policy == "goal" else rng.uniform(-1, 1, 2).astype(np.float32)
-            _, _, term, trunc, info = env.step(action)
+            if not isinstance(policy, str):
+                action = policy.act(obs, env)
+            elif policy == "goal":
+                action = env.goal_action()
+            else:
+                action = rng.uniform(-1, 1, 2).astype(np.float32)
+            obs, _, term, trunc, info = env.step(action)
             frame = env.render()
             video.write(frame)
             frames_seen += 1

@@ -25,7 +25,8 @@ from predictors.registry import available_predictors, make_predictor
 
 log = logging.getLogger(__name__)
 
-EVAL_DATASETS = {"sdd": "sdd-processed", "ind": "ind"}
+#: Evaluation dataset -> the windows it reads (synthetic = the embedded plaza, no data needed).
+EVAL_DATASETS = {"sdd": "sdd-processed", "ind": "ind", "synthetic": "synthetic"}
 SETTINGS = {"long": LONG_TERM, "short": SHORT_TERM}
 METRICS = ("ade", "fde", "kde_nll", "miss_rate", "ade_m", "fde_m")
 

@@ -22,6 +22,9 @@ MISS_THRESHOLDS: dict[tuple[str, str], tuple[float, str]] = {
     ("sdd", "short"): (14.0, "px"),
     ("ind", "long"): (20.0, "m"),
     ("ind", "short"): (5.0, "m"),
+    # The embedded plaza (metres): SDD's pixel thresholds at SDD's typical 0.037 m per pixel.
+    ("synthetic", "long"): (3.0, "m"),
+    ("synthetic", "short"): (0.5, "m"),
 }
 
 #: Trajectron++'s lower bound on the per-step log-density.

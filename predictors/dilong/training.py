@@ -72,9 +72,20 @@ class TrainConfig:
 #: Presets: model/crop/optimiser sizes. ``cpu`` was chosen by the measured trade-off in the README.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
-        "train": {"epochs": 30, "batch_size": 16, "lr": 3e-4},
-        "crop": {"long": {"grid": 64, "meters_per_cell": 1.0}, "short": {"grid": 32, "meters_per_cell": 0.5}},
-        "model": {},
+        "train": {"epochs": 40, "batch_size": 16, "lr": 5e-4},
+        "crop": {"long": {"grid": 32, "meters_per_cell": 2.0}, "short": {"grid": 32, "meters_per_cell": 0.5}},
+        "model": {
+            "unet_encoder": (16, 16, 32, 32, 32),
+            "unet_decoder": (32, 32, 32, 16, 16),
+            "unet_centre": 64,
+            "d_model": 32,
+            "n_layers": 1,
+            "n_heads": 2,
+            "ff_mult": 2,
+            "patch_size": 8,
+            "ttst_draws": 1000,
+            "kmeans_iters": 5,
+        },
     },
     "paper": {
         "train": {"epochs": 500, "batch_size": 8, "lr": 1e-4},
@@ -108,7 +119,9 @@ def resolve_config(config: TrainConfig, overrides: dict[str, Any] | None = None)
 
 def model_config(config: TrainConfig, obs_len: int, pred_len: int) -> DiLongConfig:
     spec = crop_spec(config)
-    base = {"obs_len": obs_len, "pred_len": pred_len, "grid": spec.grid}
+    base: dict[str, Any] = {"obs_len": obs_len, "pred_len": pred_len, "grid": spec.grid}
+    if config.setting == "short":  # Y-Net's short-term sampling
+        base |= {"temperature": 1.0, "ttst_threshold": 0.01}
     known = {f.name for f in dataclasses.fields(DiLongConfig)}
     unknown = sorted(set(config.model) - known)
     if unknown:
