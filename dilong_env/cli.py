@@ -259,7 +259,10 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
     from agents.evaluation import aggregate, run_episodes, write_results
     from dilong_env.env import DiLongCrowdEnv
     from dilong_env.episodes import read_manifest
+    from dilong_env.manifests import MANIFESTS, manifest_path
 
+    if not Path(args.episodes).exists() and str(args.episodes) in MANIFESTS:
+        args.episodes = manifest_path(str(args.episodes))
     episodes = read_manifest(args.episodes)
     scenes = sorted({e.scene for e in episodes})
     config = {"scene": scenes, "data_root": args.data_root, "mode": args.mode}
@@ -442,7 +445,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--forecast", choices=["none", "cv", "cv-sampled", "linear", "oracle", "dilong"], default="cv"
     )
     p.add_argument("--checkpoint", type=Path, default=None, help="Di-Long checkpoint for --forecast dilong")
-    p.add_argument("--episodes", type=Path, required=True, help="episode manifest (dilong env episodes)")
+    p.add_argument(
+        "--episodes",
+        type=Path,
+        required=True,
+        help="episode manifest (dilong env episodes), or a shipped one: plaza-5, sdd-test",
+    )
     p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--env-config", default=None, help="env config overrides as JSON")

@@ -16,7 +16,11 @@ def test_demo_on_the_embedded_scene(tmp_path: Path, capsys, monkeypatch, cache_d
     assert summary["scene"]["id"] == "synthetic:plaza" and summary["scene"]["windows_long"] > 0
     names = [r["predictor"] for r in summary["forecasts"]["synthetic"]]
     assert names[:3] == ["cv", "cv-sampled", "linear"]
-    assert [r["policy"] for r in summary["navigation"]["synthetic"]] == ["goal", "social-force", "forecast-mpc"]
+    assert [r["policy"] for r in summary["navigation"]["synthetic"]] == [
+        "goal",
+        "social-force",
+        "forecast-mpc",
+    ]
     assert (out / "demo_episode.mp4").stat().st_size > 0 and (out / "demo_episode.png").is_file()
     printed = capsys.readouterr().out
     assert "4/4 forecast-MPC episode video" in printed and "demo finished" in printed

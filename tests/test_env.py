@@ -242,3 +242,16 @@ def test_reset_config_override_and_unicycle() -> None:
     heading0 = env._heading
     env.step(np.array([0.5, 1.0], np.float32))
     assert env._heading != heading0
+
+
+def test_shipped_manifests_load_and_replay(data_root: Path) -> None:
+    from dilong_env.manifests import MANIFESTS, manifest_path
+
+    for name in MANIFESTS:
+        episodes = read_manifest(manifest_path(name))
+        assert len(episodes) >= 20 and all(e.protocol == "replace" for e in episodes)
+    cfg = {"scene": "sdd:hyang/video8", "data_root": str(data_root), "predictor": "none"}
+    env = DiLongCrowdEnv(config={**cfg, "observation": {"type": "kinematics"}})
+    sdd = [e for e in read_manifest(manifest_path("sdd-test")) if e.scene == "sdd:hyang/video8"]
+    _, info = env.reset(options={"episode": sdd[0]})
+    assert env.episode == sdd[0] and info["scene"] == "sdd:hyang/video8"
