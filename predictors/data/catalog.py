@@ -68,14 +68,20 @@ def list_scenes(dataset: str, data_root: str | Path | None = None) -> list[str]:
     raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
 
 
-def load_scene(scene_id: str, data_root: str | Path | None = None) -> Scene:
-    """Load a scene by id, e.g. ``sdd:gates/video2``, ``ind:07``, ``synthetic:plaza``."""
+def parse_scene_id(scene_id: str) -> tuple[str, str]:
+    """``"sdd:gates/video2"`` -> ``("sdd", "gates/video2")``, or a clear error."""
     dataset, sep, name = scene_id.partition(":")
     if not sep or not name:
         raise ValueError(
             f"scene id {scene_id!r} must be '<dataset>:<name>', e.g. 'sdd:gates/video2', 'ind:07', "
             "'synthetic:plaza'"
         )
+    return dataset, name
+
+
+def load_scene(scene_id: str, data_root: str | Path | None = None) -> Scene:
+    """Load a scene by id, e.g. ``sdd:gates/video2``, ``ind:07``, ``synthetic:plaza``."""
+    dataset, name = parse_scene_id(scene_id)
     if dataset == "synthetic":
         return _synthetic_scene(name)
     root = resolve_data_root(data_root)
@@ -128,12 +134,7 @@ def scene_input_files(scene_id: str, data_root: str | Path | None = None) -> lis
 
 def check_scene(scene_id: str, data_root: str | Path | None = None) -> None:
     """Raise a clear error now if ``scene_id`` cannot be loaded (unknown dataset, missing files)."""
-    dataset, sep, name = scene_id.partition(":")
-    if not sep or not name:
-        raise ValueError(
-            f"scene id {scene_id!r} must be '<dataset>:<name>', e.g. 'sdd:gates/video2', 'ind:07', "
-            "'synthetic:plaza'"
-        )
+    dataset, name = parse_scene_id(scene_id)
     if dataset not in DATASETS or dataset == "sdd-processed":
         raise ValueError(
             f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected sdd, ind, eth-ucy, synthetic"
