@@ -264,6 +264,8 @@ class DiLongCrowdEnv(gym.Env):
         self._log_valid = np.zeros((n_steps, len(replay.agent_ids)), bool)
         self._step_count = 0
         self._dist_cache_step = -1
+        self._ghosts: set[int] = set()
+        self._seen: set[int] = set()  # agents present at the start are new too: they may overlap it
         self._agents = self._agent_state(self.t)
         self._record_positions()
         self._update_forecast()
@@ -374,6 +376,7 @@ class DiLongCrowdEnv(gym.Env):
                 body_vel = np.concatenate([body_vel, np.zeros((int(new.sum()), 2))])
         t_replay = clock()
         a.world.set_agents(a.replay.agent_ids[body_idx], body_pos, body_vel, a.replay.labels[body_idx])
+        self._update_ghosts(body_idx, body_pos)
         contacts = a.world.step(self.dt, cmd_vel, heading=heading, substeps=self.substeps)
         t_physics = clock()
         self._heading = heading
@@ -437,6 +440,22 @@ class DiLongCrowdEnv(gym.Env):
             ):
                 self.timings[key] = self.timings.get(key, 0.0) + dt
         return obs, float(sum(rewards.values())), bool(terminated), bool(truncated), info
+
+    def _update_ghosts(self, idx: np.ndarray, pos: np.ndarray) -> None:
+        """Agents that appear overlapping the robot pass through it until they are clear of it.
+
+        Recorded agents appear where the recording starts them (often an entrance the robot is
+        standing in); touching one the moment it appears is not the robot's doing.
+        """
+        reach = self.config["robot"]["radius"] + self._a.radii[idx] + 0.1
+        d = np.hypot(*(pos - self._robot_pos).T) if len(idx) else np.zeros(0)
+        overlapping = set(idx[d < reach].tolist())
+        present = set(idx.tolist())
+        ghosts = (self._ghosts & overlapping) | ((present - self._seen) & overlapping)
+        self._seen |= present
+        if ghosts or ghosts != self._ghosts:
+            self._a.world.set_ghosts(self._a.replay.agent_ids[sorted(ghosts)])
+        self._ghosts = ghosts
 
     def _nearest_pedestrian(self) -> tuple[float, float]:
         """(centre distance, surface distance) from the robot to the nearest pedestrian; inf if none."""

@@ -39,6 +39,7 @@ _CAT_ROBOT, _CAT_OBSTACLE, _CAT_AGENT = 0b001, 0b010, 0b100
 _ROBOT_FILTER = pymunk.ShapeFilter(categories=_CAT_ROBOT, mask=_CAT_OBSTACLE | _CAT_AGENT)
 _OBSTACLE_FILTER = pymunk.ShapeFilter(categories=_CAT_OBSTACLE, mask=_CAT_ROBOT)
 _AGENT_FILTER = pymunk.ShapeFilter(categories=_CAT_AGENT, mask=_CAT_ROBOT)
+_GHOST_FILTER = pymunk.ShapeFilter(categories=_CAT_AGENT, mask=0)  # collides with nothing
 _STATIC_QUERY = pymunk.ShapeFilter(categories=_CAT_ROBOT, mask=_CAT_OBSTACLE)
 _WALL_KEY = -1  # obstacle key of the boundary walls (polygons are keyed by their index)
 _KIND_ORDER = {"obstacle": 0, "pedestrian": 1, "agent": 2}
@@ -292,6 +293,18 @@ class World:
         return math.inf
 
     # ----------------------------------------------------------------- agents
+    def set_ghosts(self, ids: Sequence[int]) -> None:
+        """Make agents ``ids`` pass through the robot (and every other agent collide normally).
+
+        The env uses this for recorded agents that appear on top of the robot: a contact the
+        robot could not have avoided is not a collision.
+        """
+        ghosts = {int(i) for i in ids}
+        for agent_id, (_, shape, _) in self._agents.items():
+            want = _GHOST_FILTER if agent_id in ghosts else _AGENT_FILTER
+            if shape.filter != want:
+                shape.filter = want
+
     def set_agents(
         self, ids: np.ndarray, positions: np.ndarray, velocities: np.ndarray, labels: Sequence[str]
     ) -> None:

@@ -255,3 +255,26 @@ def test_shipped_manifests_load_and_replay(data_root: Path) -> None:
     sdd = [e for e in read_manifest(manifest_path("sdd-test")) if e.scene == "sdd:hyang/video8"]
     _, info = env.reset(options={"episode": sdd[0]})
     assert env.episode == sdd[0] and info["scene"] == "sdd:hyang/video8"
+
+
+def test_agents_appearing_on_the_robot_pass_through_it() -> None:
+    env = DiLongCrowdEnv(config={**FAST, "episode": {"goal_radius": 0.001}})
+    env.reset(seed=0)
+    # put the robot exactly where a recorded pedestrian will appear a moment later
+    replay = env._a.replay
+    t_first = replay.spans[:, 0]
+    later = np.flatnonzero((t_first > env.t + 1.0) & (replay.labels == "Pedestrian"))
+    i = int(later[0])
+    pos, _ = replay.positions_at(np.array([i]), np.array([t_first[i]]))
+    start = tuple(pos[0, 0])
+    episode = Episode(scene=env.episode.scene, start_time=float(t_first[i]) - 0.4, start=start,
+                      goal=(start[0] + 3.0, start[1]), time_limit=3.0)  # fmt: skip
+    env.reset(options={"episode": episode})
+    was_ghost = False
+    for _ in range(5):
+        _, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+        was_ghost |= i in env._ghosts
+        if term or trunc:
+            break
+    assert was_ghost
+    assert not [c for c in env._stats.contacts if c["other_id"] == int(replay.agent_ids[i])]
