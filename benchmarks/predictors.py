@@ -1,0 +1,154 @@
+"""The paper's Tables I-IV protocol on the data present: methods x {ADE, FDE, KDE-NLL, miss rate}.
+
+Writes ``predictors.json``, ``predictors.md`` and ``predictors_fde.png`` into ``--out``. Rows: the
+baselines (cv, cv-sampled fitted on train, linear) and every Di-Long checkpoint given with
+``--dilong NAME=PATH`` (default: the shipped long-term one), mean +- std over ``--seeds``; next to
+them the paper's published rows, labelled as quoted. ``--quick`` evaluates one seed on the
+embedded plaza (no data needed), for CI.
+
+    python -m benchmarks.predictors [--data-root R] [--out results/] [--seeds 3] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from dilong_env.tables import format_table
+from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
+
+#: Published rows (Das et al., SDD tables; pixels), quoted, not measured here.
+PAPER_ROWS = {
+    ("sdd", "long"): [
+        ("Y-Net (paper, quoted)", 46.00, 77.45, 11.23, 0.26),
+        ("Goal-SAR (paper, quoted)", 53.08, 79.26, 11.53, 0.31),
+        ("Di-Long w/o distillation (paper, quoted)", 48.92, 76.31, 10.93, 0.34),
+        ("Di-Long (paper, quoted)", 48.21, 72.41, 10.85, 0.28),
+    ],
+    ("sdd", "short"): [
+        ("Y-Net (paper, quoted)", 8.25, 12.10, 8.22, 0.25),
+        ("Goal-SAR (paper, quoted)", 7.98, 12.21, 7.93, 0.23),
+        ("Di-Long (paper, quoted)", 7.43, 12.07, 7.85, 0.20),
+    ],
+}
+BASELINES = ("cv", "cv-sampled", "linear")
+
+
+def run(
+    datasets: list[str], settings: list[str], seeds: int, data_root: str | None, dilong: dict[str, str]
+) -> list[dict]:
+    """One record per (dataset, setting, method): measured rows, then quoted rows."""
+    from predictors.evaluation import EvalConfig, evaluate
+    from predictors.registry import make_predictor
+
+    records = []
+    for dataset in datasets:
+        for setting in settings:
+            methods = [(m, m, None) for m in BASELINES]
+            for label, path in dilong.items():
+                try:
+                    predictor = make_predictor("dilong", checkpoint=path)
+                except (FileNotFoundError, ValueError) as exc:
+                    print(f"skipping {label}: {exc}")
+                    continue
+                if predictor.obs_len == (5 if setting == "long" else 8):
+                    methods.append((label, "dilong", path))
+            for label, name, checkpoint in methods:
+                cfg = EvalConfig(predictor=name, dataset=dataset, setting=setting, seeds=seeds,
+                                 checkpoint=checkpoint, data_root=data_root)  # fmt: skip
+                r = evaluate(cfg, progress=False)
+                records.append({"method": label, "quoted": False, **r})
+            for label, ade, fde, nll, mr in PAPER_ROWS.get((dataset, setting), []):
+                quoted = {"ade": ade, "fde": fde, "kde_nll": nll, "miss_rate": mr, "unit": "px"}
+                records.append(
+                    {"method": label, "quoted": True, "dataset": dataset, "setting": setting, **quoted}
+                )
+    return records
+
+
+def markdown(records: list[dict]) -> str:
+    """One table per dataset and setting; quoted rows in italics."""
+    out = []
+    for key in dict.fromkeys((r["dataset"], r["setting"]) for r in records):
+        rows = [r for r in records if (r["dataset"], r["setting"]) == key]
+        unit = rows[0]["unit"]
+        out.append(f"**{key[0]} {key[1]}-term** (best of 20; {unit}; mean +- std over seeds)\n")
+
+        def cell(r: dict, m: str) -> str:
+            v = r.get(m)
+            if v is None:
+                return "-"
+            std = r.get(f"{m}_std")
+            return f"{v:.2f}" + (f" +- {std:.2f}" if std is not None and not r["quoted"] else "")
+
+        table = [[f"*{r['method']}*" if r["quoted"] else r["method"], *(cell(r, m) for m in
+                  ("ade", "fde", "kde_nll", "miss_rate"))] for r in rows]  # fmt: skip
+        out.append(format_table(["method", "ADE", "FDE", "KDE-NLL", "miss rate"], table, markdown=True))
+        out.append("")
+    return "\n".join(out)
+
+
+def plot(records: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(dict.fromkeys((r["dataset"], r["setting"]) for r in records))
+    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 3.5), squeeze=False)
+    for ax, key in zip(axes[0], groups, strict=True):
+        rows = [r for r in records if (r["dataset"], r["setting"]) == key]
+        colours = ["#bbbbbb" if r["quoted"] else "#3b78c4" for r in rows]
+        ax.barh([r["method"] for r in rows], [r["fde"] for r in rows], color=colours,
+                xerr=[r.get("fde_std") or 0 for r in rows])  # fmt: skip
+        ax.invert_yaxis()
+        ax.set_xlabel(f"FDE, best of 20 ({rows[0]['unit']})")
+        ax.set_title(f"{key[0]} {key[1]}-term (grey: quoted)")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="folder for JSON, Markdown and PNG")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--settings", nargs="+", default=["long", "short"], choices=["long", "short"])
+    parser.add_argument(
+        "--dilong",
+        action="append",
+        default=None,
+        metavar="NAME=PATH",
+        help="a Di-Long checkpoint to evaluate (repeatable; default: the shipped one)",
+    )
+    parser.add_argument("--quick", action="store_true", help="one seed on the embedded plaza (for CI)")
+    args = parser.parse_args(argv)
+    from predictors.dilong.serving import DEFAULT_CHECKPOINT
+
+    dilong = dict(item.split("=", 1) for item in args.dilong) if args.dilong else {}
+    if args.dilong is None and DEFAULT_CHECKPOINT.is_file():
+        dilong = {"Di-Long cpu (shipped)": str(DEFAULT_CHECKPOINT)}
+    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
+    if args.quick:
+        datasets, settings, seeds = ["synthetic"], ["long"], 1
+    else:
+        if not data_root:
+            parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
+        datasets, settings, seeds = ["sdd"], args.settings, args.seeds
+    records = run(datasets, settings, seeds, data_root, dilong)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "predictors.json", {"records": records, "seeds": seeds})
+    text = markdown(records)
+    atomic_write_text(args.out / "predictors.md", text)
+    plot(records, args.out / "predictors_fde.png")
+    print(text)
+    print(f"wrote {args.out / 'predictors.json'}, predictors.md and predictors_fde.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
