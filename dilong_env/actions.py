@@ -19,7 +19,19 @@ def _checked(action: np.ndarray) -> np.ndarray:
     return np.clip(a, -1.0, 1.0)
 
 
-class HolonomicAction:
+class _ActionType:
+    """Shared limits and the action space ([-1, 1]^2) of both action types."""
+
+    def __init__(self, cfg: dict):
+        self.max_speed = float(cfg["max_speed"])
+        self.max_accel = float(cfg["max_acceleration"])
+
+    @property
+    def space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+
+class HolonomicAction(_ActionType):
     """(vx, vy) in [-1, 1]^2, scaled by ``max_speed`` (norm capped).
 
     In the observation's frame: world axes with ``frame="world"``, the robot's heading frame
@@ -27,13 +39,8 @@ class HolonomicAction:
     """
 
     def __init__(self, cfg: dict, frame: str = "world"):
-        self.max_speed = float(cfg["max_speed"])
-        self.max_accel = float(cfg["max_acceleration"])
+        super().__init__(cfg)
         self.frame = frame
-
-    @property
-    def space(self) -> spaces.Box:
-        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
 
     def command(
         self, action: np.ndarray, velocity: np.ndarray, heading: float, dt: float
@@ -67,18 +74,13 @@ class HolonomicAction:
         return (d / n * min(speed, self.max_speed) / self.max_speed).astype(np.float32)
 
 
-class UnicycleAction:
+class UnicycleAction(_ActionType):
     """(v, omega) in [-1, 1]^2: forward speed x ``max_speed``, turn rate x ``max_angular_speed``."""
 
     def __init__(self, cfg: dict):
-        self.max_speed = float(cfg["max_speed"])
-        self.max_accel = float(cfg["max_acceleration"])
+        super().__init__(cfg)
         self.max_omega = float(cfg["max_angular_speed"])
         self.allow_reverse = bool(cfg["allow_reverse"])
-
-    @property
-    def space(self) -> spaces.Box:
-        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
 
     def command(
         self, action: np.ndarray, velocity: np.ndarray, heading: float, dt: float
