@@ -257,6 +257,7 @@ def _policy(spec: str, forecast: str):
 
 def cmd_agent_eval(args: argparse.Namespace) -> int:
     from agents.evaluation import aggregate, run_episodes, write_results
+    from dilong_env.config import DEFAULT_CONFIG, merge_config
     from dilong_env.env import DiLongCrowdEnv
     from dilong_env.episodes import read_manifest
     from dilong_env.manifests import MANIFESTS, manifest_path
@@ -272,17 +273,13 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
         config["predictor"] = args.forecast
     if args.checkpoint:
         config["predictor_kwargs"] = {"checkpoint": str(args.checkpoint)}
-    config = _merge_overrides(config, _json_arg(args.env_config, "--env-config"))
+    config = merge_config(merge_config(DEFAULT_CONFIG, config), _json_arg(args.env_config, "--env-config"))
     policy = _policy(args.policy, args.forecast)
     if hasattr(policy, "model"):
         # a trained policy sees observations shaped as in training: take its run's env overrides
-        from agents.training import _model_path, _run_config
+        from agents.training import trained_env_overrides
 
-        run = _run_config(_model_path(args.policy)) or {}
-        trained = run.get("config", {}).get("env_config", {})
-        config = _merge_overrides(
-            config, {k: v for k, v in trained.items() if k in ("observation", "action")}
-        )
+        config = merge_config(config, trained_env_overrides(args.policy))
     env = DiLongCrowdEnv(config=config)
     records = run_episodes(env, policy, episodes, seed=args.seed, progress=not args.quiet)
     agg = aggregate(records, seed=args.seed)
@@ -303,13 +300,6 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
     print(format_table(["metric", "value", "95% CI"], rows))
     print(f"wrote {out} and {out.with_suffix('.jsonl')}")
     return 0
-
-
-def _merge_overrides(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge_overrides(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 # --------------------------------------------------------------------------- demo

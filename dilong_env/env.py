@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import cv2
@@ -56,7 +56,9 @@ class SceneAssets:
     scanner: RangeScanner | None = None
     forecasts: ForecastProvider | None = None
     renderer: Any = None
-    extras: dict = field(default_factory=dict)
+    #: The replay with pedestrians that leave the robot no room at start or goal hidden, built
+    #: on the first replace-protocol episode of the scene.
+    episode_candidates: Any = None
 
 
 class DiLongCrowdEnv(gym.Env):
@@ -190,8 +192,9 @@ class DiLongCrowdEnv(gym.Env):
         assets = self._scene_assets(scene_id)
         ep_cfg = self.config["episode"]
         if ep_cfg["protocol"] == "replace":
-            filtered = _ReplayWithFreeStartGoal(assets)
-            return sample_replace_episode(filtered, scene_id, rng, ep_cfg)
+            if assets.episode_candidates is None:
+                assets.episode_candidates = _ReplayWithFreeStartGoal(assets)
+            return sample_replace_episode(assets.episode_candidates, scene_id, rng, ep_cfg)
         return sample_random_episode(
             scene_id,
             assets.free_space,
