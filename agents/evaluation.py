@@ -3,7 +3,8 @@
 `run_episodes` gives one JSON-ready record per episode (the env's end-of-episode summary plus
 steps, return and, in reactive mode, the perturbation of the crowd); `aggregate` turns records
 into rates and means, each with a seeded 95% percentile-bootstrap interval over episodes;
-`write_results` stores both atomically.
+`write_results` stores both atomically. `resolve_manifest` and `eval_env_config` are how
+``dilong agent eval`` (and the navigation benchmark) find a manifest and build the env for it.
 """
 
 from __future__ import annotations
@@ -59,6 +60,50 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None
     return value
+
+
+def resolve_manifest(spec: str | Path) -> Path:
+    """``spec`` as a manifest path, or, where no such file exists, the shipped manifest of that name."""
+    from dilong_env.manifests import MANIFESTS, manifest_path
+
+    if not Path(spec).exists() and str(spec) in MANIFESTS:
+        return manifest_path(str(spec))
+    return Path(spec)
+
+
+def eval_env_config(
+    episodes: Sequence[Episode],
+    forecast: str,
+    data_root: str | None = None,
+    mode: str = "replay",
+    checkpoint: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    trained_policy: str | Path | None = None,
+) -> dict[str, Any]:
+    """The env config that evaluates a policy on ``episodes`` with ``forecast`` forecasts.
+
+    Scenes are those of the episodes; ``forecast="none"`` gives the kinematics observation (no
+    predictor); ``checkpoint`` is the Di-Long checkpoint of ``forecast="dilong"``; ``overrides``
+    are merged over the defaults; ``trained_policy`` (an SB3 .zip or run folder) adds the
+    observation and action overrides its training run used, so the env matches the model.
+    """
+    from dilong_env.config import DEFAULT_CONFIG, merge_config
+
+    scenes = sorted({e.scene for e in episodes})
+    config: dict[str, Any] = {"scene": scenes, "data_root": data_root, "mode": mode}
+    if forecast == "none":
+        config |= {"predictor": "none", "observation": {"type": "kinematics"}}
+    else:
+        config["predictor"] = forecast
+    if checkpoint:
+        config["predictor_kwargs"] = {"checkpoint": str(checkpoint)}
+    config = merge_config(merge_config(DEFAULT_CONFIG, config), overrides or {})
+    if trained_policy is not None:
+        # a trained policy sees observations shaped as in training: take its run's env overrides
+        from agents.training import trained_env_overrides
+
+        config = merge_config(config, trained_env_overrides(trained_policy))
+    return config
 
 
 def run_episodes(

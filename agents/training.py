@@ -505,6 +505,12 @@ def _algo_of(model_path: Path) -> str:
     return "sac" if ".sac." in module else "ppo"
 
 
+def trained_run_config(path: str | Path) -> dict[str, Any] | None:
+    """The training `TrainConfig` (as saved) of a model given by run folder or .zip; None if not saved."""
+    run = _run_config(_model_path(path))
+    return None if run is None else run.get("config")
+
+
 def trained_env_overrides(path: str | Path) -> dict[str, Any]:
     """The observation and action overrides a trained model's run used (so eval envs match it)."""
     run = _run_config(_model_path(path)) or {}

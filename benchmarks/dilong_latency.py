@@ -37,6 +37,69 @@ def _median_ms(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def latency_windows(data_root: str | None, dataset: str = "sdd-processed"):
+    """Long-term test windows of one scene and its map: ``(windows, rows, context, scene_id)``.
+
+    The scene is the one with the most windows (``dataset="sdd-processed"``: an SDD test video;
+    ``"synthetic"``: the embedded plaza's windows, built from ``synthetic:plaza``, no data root).
+    """
+    from predictors.context import scene_context
+    from predictors.data import catalog
+    from predictors.data.windows import WindowConfig
+
+    if dataset == "synthetic":
+        windows = catalog.load_scene_windows("synthetic:plaza", WindowConfig.preset("long"))
+    else:
+        windows = catalog.load_windows(dataset, "long", "test", data_root)
+    which = int(np.bincount(windows.scene_index, minlength=len(windows.scene_ids)).argmax())
+    scene = windows.scene_ids[which]
+    rows = np.flatnonzero(windows.scene_index == which)
+    context = scene_context(scene, data_root, float(windows.meters_per_pixel[rows[0]]))
+    return windows, rows, context, scene
+
+
+def latency_request(windows, rows: np.ndarray, context, n: int):
+    """``n`` agents of those windows (repeated when there are fewer), with their future (oracle)."""
+    from predictors.protocol import PredictionRequest
+
+    pick = np.resize(rows, n)
+    return PredictionRequest(windows.obs[pick], context=context, future=windows.fut[pick])
+
+
+def train_throughput(
+    net: torch.nn.Module, dataset, batch_size: int, n_batches: int, lr: float = 1e-4, warmup: int = 1,
+    seed: int = 0,
+) -> dict:  # fmt: skip
+    """Windows/s of ``net.loss`` + backward + Adam step on shuffled batches of ``dataset``.
+
+    ``warmup`` untimed batches first; ``data_ms_per_batch`` is the batch building share.
+    """
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    total = warmup + n_batches
+    order = np.resize(np.random.default_rng(seed).permutation(len(dataset)), total * batch_size)
+    data_s = step_s = 0.0
+    for k in range(total):
+        t0 = time.perf_counter()
+        batch = dataset.batch(order[k * batch_size : (k + 1) * batch_size])
+        t1 = time.perf_counter()
+        loss, _ = net.loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if k >= warmup:
+            data_s += t1 - t0
+            step_s += time.perf_counter() - t1
+    seconds = data_s + step_s
+    return {
+        "batch_size": batch_size,
+        "batches": n_batches,
+        "windows_per_s": batch_size * n_batches / seconds,
+        "ms_per_batch": seconds / n_batches * 1e3,
+        "data_ms_per_batch": data_s / n_batches * 1e3,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=None, help="Di-Long checkpoint (default: the shipped one)")
@@ -46,25 +109,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from predictors.context import scene_context
     from predictors.data import catalog
     from predictors.dilong.serving import DEFAULT_CHECKPOINT, DiLongPredictor
-    from predictors.protocol import PredictionRequest
     from predictors.registry import make_predictor
 
     data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
     checkpoint = args.checkpoint or DEFAULT_CHECKPOINT
     dilong = DiLongPredictor(checkpoint)
     cvs = make_predictor("cv-sampled")
-    windows = catalog.load_windows("sdd-processed", "long", "test", data_root)
-    scene = windows.scene_ids[0]
-    rows = np.flatnonzero(windows.scene_index == 0)
-    context = scene_context(scene, data_root, float(windows.meters_per_pixel[rows[0]]))
+    windows, rows, context, scene = latency_windows(data_root)
     out: dict = {"checkpoint": str(checkpoint), "threads": args.threads, "scene": scene, "latency": []}
     print(f"Di-Long latency ({checkpoint}, {args.threads} threads), S=20, 30 s horizon, scene {scene}")
     for n in (1, 20, 100):
-        pick = np.resize(rows, n)
-        req = PredictionRequest(windows.obs[pick], context=context)
+        req = latency_request(windows, rows, context, n)
         gen = np.random.default_rng(0)
         ms = _median_ms(lambda r=req, g=gen: dilong.predict(r, 20, g), args.repeats)
         base = _median_ms(lambda r=req, g=gen: cvs.predict(r, 20, g), args.repeats)
@@ -77,24 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     from predictors.dilong.dataset import WindowDataset
 
     train_w = catalog.load_windows("sdd-processed", "long", "train", data_root)
-    net = dilong.net
-    net.train()
     ds = WindowDataset(train_w, SceneMaps.for_windows(train_w, data_root), dilong.spec, augment=True, seed=0)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-    batch_size, n_batches = 16, 8
-    order = np.random.default_rng(0).permutation(len(train_w))
-    t = time.perf_counter()
-    for k in range(n_batches):
-        batch = ds.batch(order[k * batch_size : (k + 1) * batch_size])
-        loss, _ = net.loss(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    seconds = time.perf_counter() - t
-    out["train_windows_per_s"] = batch_size * n_batches / seconds
+    r = train_throughput(dilong.net, ds, batch_size=16, n_batches=8)
+    out["train_windows_per_s"] = r["windows_per_s"]
     out["epoch_seconds_estimate"] = len(train_w) / out["train_windows_per_s"]
     out["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"training: {out['train_windows_per_s']:.1f} windows/s (batch {batch_size}), "
+    print(f"training: {out['train_windows_per_s']:.1f} windows/s (batch {r['batch_size']}), "
           f"~{out['epoch_seconds_estimate']:.0f} s per epoch of {len(train_w)} windows")  # fmt: skip
     print(f"peak memory (max RSS): {out['max_rss_mb']:.0f} MB")
     if args.json:

@@ -36,8 +36,12 @@ def env_config(scene: str, data_root: str | None, predictor: str, cached: bool, 
     }
 
 
-def single_process(config: dict, steps: int, seed: int = 0) -> dict:
-    """Steps/s (resets excluded), mean agents present, and seconds per step phase."""
+def single_process(config: dict, steps: int, seed: int = 0, warmup: int = 200) -> dict:
+    """Steps/s (resets excluded), mean agents present, and microseconds per step phase.
+
+    The first reset (which fills the forecast cache of a cached config) is timed apart, then
+    ``min(warmup, steps)`` untimed steps, then ``steps`` timed ones.
+    """
     from dilong_env.env import DiLongCrowdEnv
 
     env = DiLongCrowdEnv(config=config)
@@ -46,7 +50,7 @@ def single_process(config: dict, steps: int, seed: int = 0) -> dict:
     first_reset = time.perf_counter() - t0
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (steps, 2)).astype(np.float32)
-    for a in actions[: min(200, steps)]:  # warm-up
+    for a in actions[: min(warmup, steps)]:  # warm-up
         *_, term, trunc, _ = env.step(a)
         if term or trunc:
             env.reset()
@@ -83,25 +87,59 @@ def _make(config: dict):
     return gym.make("dilong_env:DiLongCrowd-v0", config=config)
 
 
-def vec_env(config: dict, n_envs: int, steps: int) -> float:
-    """Total env steps/s of a SubprocVecEnv with ``n_envs`` workers (random actions, auto-reset)."""
+def _peak_rss_mb(pid: int) -> float | None:
+    """Peak resident set size of a live process (Linux ``VmHWM``), MB; None where unknown."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def vec_env_stats(
+    config: dict, n_envs: int, steps: int, start_method: str = "forkserver", warmup: int = 50
+) -> dict:
+    """A SubprocVecEnv with ``n_envs`` workers (random actions, auto-reset): total steps/s etc.
+
+    ``steps`` env steps in all (``steps // n_envs`` vector steps, at least one) after ``warmup``
+    untimed vector steps. ``worker_peak_rss_mb``: the largest worker's peak RSS (None off Linux).
+    """
     from functools import partial
 
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    venv = SubprocVecEnv([partial(_make, config) for _ in range(n_envs)], start_method="forkserver")
+    t0 = time.perf_counter()
+    venv = SubprocVecEnv([partial(_make, config) for _ in range(n_envs)], start_method=start_method)
     try:
         venv.seed(0)
         venv.reset()
+        start_s = time.perf_counter() - t0
         rng = np.random.default_rng(0)
-        for _ in range(50):
+        for _ in range(warmup):
             venv.step(rng.uniform(-1, 1, (n_envs, 2)).astype(np.float32))
+        vector_steps = max(steps // n_envs, 1)
         t = time.perf_counter()
-        for _ in range(steps // n_envs):
+        for _ in range(vector_steps):
             venv.step(rng.uniform(-1, 1, (n_envs, 2)).astype(np.float32))
-        return (steps // n_envs) * n_envs / (time.perf_counter() - t)
+        seconds = time.perf_counter() - t
+        rss = [_peak_rss_mb(p.pid) for p in getattr(venv, "processes", [])]
+        rss = [r for r in rss if r is not None]
     finally:
         venv.close()
+    return {
+        "envs": n_envs,
+        "steps": vector_steps * n_envs,
+        "steps_per_s": vector_steps * n_envs / seconds,
+        "start_s": start_s,
+        "worker_peak_rss_mb": max(rss) if rss else None,
+    }
+
+
+def vec_env(config: dict, n_envs: int, steps: int, start_method: str = "forkserver") -> float:
+    """Total env steps/s of a SubprocVecEnv with ``n_envs`` workers (see `vec_env_stats`)."""
+    return vec_env_stats(config, n_envs, steps, start_method)["steps_per_s"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,26 +38,26 @@ def _request(num_agents: int, seed: int = 0) -> PredictionRequest:
     return PredictionRequest(path[:, : LONG_TERM.obs_len], future=path[:, LONG_TERM.obs_len :])
 
 
+def time_predict(
+    predictor, request: PredictionRequest, repeats: int, warmup: int = 3, num_samples: int = NUM_SAMPLES
+) -> dict[str, Any]:
+    """Median/min milliseconds of ``predictor.predict(request, num_samples, ...)`` over ``repeats``."""
+    generator = np.random.default_rng(0)
+    for _ in range(warmup):
+        predictor.predict(request, num_samples, generator)
+    times = []
+    for _ in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        predictor.predict(request, num_samples, generator)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {"repeats": len(times), "median_ms": statistics.median(times), "min_ms": min(times)}
+
+
 def measure(name: str, num_agents: int, repeats: int, warmup: int = 3) -> dict[str, Any]:
     """Median/min milliseconds of ``predict`` for one predictor and batch size."""
     predictor = make_predictor(name, setting=LONG_TERM)
-    request = _request(num_agents)
-    generator = np.random.default_rng(0)
-    for _ in range(warmup):
-        predictor.predict(request, NUM_SAMPLES, generator)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        predictor.predict(request, NUM_SAMPLES, generator)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return {
-        "predictor": name,
-        "agents": num_agents,
-        "num_samples": NUM_SAMPLES,
-        "repeats": repeats,
-        "median_ms": statistics.median(times),
-        "min_ms": min(times),
-    }
+    timing = time_predict(predictor, _request(num_agents), repeats, warmup)
+    return {"predictor": name, "agents": num_agents, "num_samples": NUM_SAMPLES, **timing}
 
 
 def run(quick: bool = False) -> dict[str, Any]:

@@ -6,7 +6,7 @@ baselines (cv, cv-sampled fitted on train, linear) and every Di-Long checkpoint 
 them the paper's published rows, labelled as quoted. ``--quick`` evaluates one seed on the
 embedded plaza (no data needed), for CI.
 
-    python -m benchmarks.predictors [--data-root R] [--out results/] [--seeds 3] [--quick]
+    python -m benchmarks.predictors [--data-root R] [--out benchmarks/results] [--seeds 3] [--quick]
 """
 
 from __future__ import annotations
@@ -16,9 +16,11 @@ import os
 import sys
 from pathlib import Path
 
+from benchmarks.machine import machine_info, write_results
 from dilong_env.tables import format_table
-from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
+from predictors.atomic import atomic_path
 
+NAME = "predictors"
 #: Published rows (Das et al., SDD tables; pixels), quoted, not measured here.
 PAPER_ROWS = {
     ("sdd", "long"): [
@@ -68,8 +70,9 @@ def run(
     return records
 
 
-def markdown(records: list[dict]) -> str:
+def markdown(payload: dict) -> str:
     """One table per dataset and setting; quoted rows in italics."""
+    records = payload["records"]
     out = []
     for key in dict.fromkeys((r["dataset"], r["setting"]) for r in records):
         rows = [r for r in records if (r["dataset"], r["setting"]) == key]
@@ -115,7 +118,9 @@ def plot(records: list[dict], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
-    parser.add_argument("--out", type=Path, default=Path("results"), help="folder for JSON, Markdown and PNG")
+    parser.add_argument(
+        "--out", type=Path, default=Path("benchmarks/results"), help="folder for JSON, Markdown and PNG"
+    )
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--settings", nargs="+", default=["long", "short"], choices=["long", "short"])
     parser.add_argument(
@@ -126,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         help="a Di-Long checkpoint to evaluate (repeatable; default: the shipped one)",
     )
     parser.add_argument("--quick", action="store_true", help="one seed on the embedded plaza (for CI)")
+    parser.add_argument("--quiet", action="store_true", help="accepted for the suite; this script has no bar")
     args = parser.parse_args(argv)
     from predictors.dilong.serving import DEFAULT_CHECKPOINT
 
@@ -140,13 +146,25 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
         datasets, settings, seeds = ["sdd"], args.settings, args.seeds
     records = run(datasets, settings, seeds, data_root, dilong)
+    data = "the embedded plaza (synthetic:plaza-5 test windows)" if args.quick else (
+        "processed SDD test splits: Y-Net long-term windows and TrajNet short-term windows")  # fmt: skip
+    payload = {
+        "benchmark": NAME,
+        "quick": args.quick,
+        "machine": machine_info(),
+        "data": data,
+        "seeds": seeds,
+        "plots": ["predictors_fde.png"],
+        "differs_from_paper": "Di-Long rows are the cpu preset trained on this machine (100 epochs of "
+        "32 x 32 agent-centred crops), not the paper's 500 epochs at 256 x 256 on a GPU",
+        "records": records,
+    }
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(args.out / "predictors.json", {"records": records, "seeds": seeds})
-    text = markdown(records)
-    atomic_write_text(args.out / "predictors.md", text)
     plot(records, args.out / "predictors_fde.png")
+    text = markdown(payload)
+    path = write_results(args.out, NAME, payload, text)
     print(text)
-    print(f"wrote {args.out / 'predictors.json'}, predictors.md and predictors_fde.png")
+    print(f"wrote {path}, predictors.md and predictors_fde.png")
     return 0
 
 

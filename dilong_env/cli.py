@@ -95,6 +95,7 @@ def cmd_predict_train(args: argparse.Namespace) -> int:
         val_max_windows=args.val_max_windows,
         model=_json_arg(args.model_overrides, "--model-overrides"),
         crop=_json_arg(args.crop_overrides, "--crop-overrides"),
+        window=_json_arg(args.window_overrides, "--window-overrides"),
         **explicit,
     )
     config = resolve_config(config, explicit)
@@ -256,30 +257,23 @@ def _policy(spec: str, forecast: str):
 
 
 def cmd_agent_eval(args: argparse.Namespace) -> int:
-    from agents.evaluation import aggregate, run_episodes, write_results
-    from dilong_env.config import DEFAULT_CONFIG, merge_config
+    from agents.evaluation import aggregate, eval_env_config, resolve_manifest, run_episodes, write_results
     from dilong_env.env import DiLongCrowdEnv
     from dilong_env.episodes import read_manifest
-    from dilong_env.manifests import MANIFESTS, manifest_path
 
-    if not Path(args.episodes).exists() and str(args.episodes) in MANIFESTS:
-        args.episodes = manifest_path(str(args.episodes))
+    args.episodes = resolve_manifest(args.episodes)
     episodes = read_manifest(args.episodes)
     scenes = sorted({e.scene for e in episodes})
-    config = {"scene": scenes, "data_root": args.data_root, "mode": args.mode}
-    if args.forecast == "none":
-        config |= {"predictor": "none", "observation": {"type": "kinematics"}}
-    else:
-        config["predictor"] = args.forecast
-    if args.checkpoint:
-        config["predictor_kwargs"] = {"checkpoint": str(args.checkpoint)}
-    config = merge_config(merge_config(DEFAULT_CONFIG, config), _json_arg(args.env_config, "--env-config"))
     policy = _policy(args.policy, args.forecast)
-    if hasattr(policy, "model"):
-        # a trained policy sees observations shaped as in training: take its run's env overrides
-        from agents.training import trained_env_overrides
-
-        config = merge_config(config, trained_env_overrides(args.policy))
+    config = eval_env_config(
+        episodes,
+        args.forecast,
+        data_root=args.data_root,
+        mode=args.mode,
+        checkpoint=args.checkpoint,
+        overrides=_json_arg(args.env_config, "--env-config"),
+        trained_policy=args.policy if hasattr(policy, "model") else None,
+    )
     env = DiLongCrowdEnv(config=config)
     records = run_episodes(env, policy, episodes, seed=args.seed, progress=not args.quiet)
     agg = aggregate(records, seed=args.seed)
@@ -300,6 +294,13 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
     print(format_table(["metric", "value", "95% CI"], rows))
     print(f"wrote {out} and {out.with_suffix('.jsonl')}")
     return 0
+
+
+# --------------------------------------------------------------------------- bench
+def cmd_bench_all(args: argparse.Namespace) -> int:
+    from benchmarks.suite import run
+
+    return run(args)
 
 
 # --------------------------------------------------------------------------- demo
@@ -356,9 +357,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_predict_eval)
     p = predict.add_parser("train", help="train the Di-Long teacher/student pair on the processed SDD splits")
     p.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="size preset (default: cpu)")
-    p.add_argument("--dataset", default="sdd", choices=["sdd"])
+    p.add_argument(
+        "--dataset",
+        default="sdd",
+        choices=["sdd", "sdd-raw", "ind", "synthetic"],
+        help="sdd: the processed splits (default); sdd-raw / ind / synthetic: windows cut from scenes",
+    )
     p.add_argument("--setting", default="long", choices=["long", "short"])
     _add_data_root(p)
+    p.add_argument(
+        "--window-overrides",
+        default=None,
+        help="WindowConfig fields as JSON for sdd-raw/ind/synthetic, e.g. '{\"pred_len\": 60}'",
+    )
     p.add_argument(
         "--out", type=Path, default=Path("runs/dilong"), help="output folder (default: runs/dilong)"
     )
@@ -455,6 +466,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results/demo"), help="folder for the demo's files")
     _add_data_root(p)
     p.set_defaults(func=cmd_demo)
+
+    bench = sub.add_parser("bench", help="the benchmark suite").add_subparsers(dest="action", required=True)
+    p = bench.add_parser("all", help="run every benchmark (or --only some), then optionally the README")
+    from benchmarks.suite import add_arguments
+
+    add_arguments(p)
+    p.set_defaults(func=cmd_bench_all)
     return parser
 
 

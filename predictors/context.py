@@ -16,8 +16,8 @@ def _labels(scene_id: str, root: str | None):
     if dataset == "sdd":
         path = sdd.semantic_mask_path(Path(root), name)
         return None if path is None else sdd.read_semantic_mask(path)
-    scene = catalog.load_scene(scene_id, root)
-    return scene.semantic_labels if scene.has_semantic_map else None
+    found = catalog.scene_semantic_map(scene_id, root)
+    return None if found is None else found[0]
 
 
 def scene_context(scene_id: str, data_root: str | Path | None, meters_per_pixel: float) -> SceneContext:

@@ -313,3 +313,22 @@ def test_register_predictor() -> None:
         assert isinstance(make_predictor("test-cv"), LinearFit)
     finally:
         registry._FACTORIES.pop("test-cv", None)
+
+
+def test_dilong_threads_option_keeps_forecasts_and_restores_torch() -> None:
+    import torch
+
+    from predictors.protocol import PredictionRequest
+
+    t = np.arange(5, dtype=np.float64)[None, :, None]
+    history = np.concatenate([np.stack([10 + 1.2 * t[..., 0], 20 + 0.3 * k + 0 * t[..., 0]], -1)
+                              for k in range(3)])  # fmt: skip
+    request = PredictionRequest(history)
+    default = make_predictor("dilong").predict(request, 4, np.random.default_rng(7)).samples
+    before = torch.get_num_threads()
+    other = 2 if before == 1 else 1
+    capped = make_predictor("dilong", threads=other).predict(request, 4, np.random.default_rng(7)).samples
+    assert torch.get_num_threads() == before
+    np.testing.assert_allclose(capped, default, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="threads must be None or at least 1"):
+        make_predictor("dilong", threads=0)

@@ -39,5 +39,5 @@ def test_markdown_marks_quoted_rows() -> None:
         {"method": "cv", "quoted": False, **where, **measured},
         {"method": "Di-Long (paper, quoted)", "quoted": True, **where, **quoted},
     ]
-    text = bench.markdown(records)
+    text = bench.markdown({"records": records})
     assert "*Di-Long (paper, quoted)*" in text and "1.00 +- 0.10" in text and "72.41 " in text

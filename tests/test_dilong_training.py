@@ -103,3 +103,28 @@ def test_ddp_two_cpu_processes(tmp_path: Path, data_root: Path, cache_dir: Path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     payload = load_checkpoint(tmp_path / "ddp" / "last.pt")
     assert payload["epoch"] == 0
+
+
+def test_trains_on_scene_windows_with_another_horizon(tmp_path: Path, cache_dir: Path) -> None:
+    explicit = {"epochs": 1, "batch_size": 8}
+    cfg = TrainConfig(out=str(tmp_path / "h"), dataset="synthetic", window={"pred_len": 12, "stride": 6},
+                      max_train_windows=16, val_max_windows=8, val_samples=5, model=TINY_MODEL,
+                      crop=TINY_CROP, **explicit)  # fmt: skip
+    out = train(resolve_config(cfg, explicit), progress=False)
+    payload = load_checkpoint(out / "best.pt")
+    assert payload["model_config"]["pred_len"] == 12 and payload["model_config"]["anchor"] == 6
+    assert payload["train_config"]["window"] == {"pred_len": 12, "stride": 6}
+    assert all(s.startswith("synthetic:") for s in payload["val_scenes"])
+
+
+@pytest.mark.parametrize(
+    ("dataset", "window", "match"),
+    [
+        ("sdd", {"pred_len": 60}, "window overrides need dataset sdd-raw"),
+        ("synthetic", {"horizon": 60}, r"unknown window options \['horizon'\]"),
+        ("eth", {}, "unknown training dataset 'eth'"),
+    ],
+)
+def test_bad_dataset_or_window_options_are_named(dataset: str, window: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        resolve_config(TrainConfig(dataset=dataset, window=window))

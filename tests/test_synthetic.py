@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from predictors.data.errors import DataNotFoundError
 from predictors.data.scene import PEDESTRIAN, SEMANTIC_CLASSES, Scene
 from predictors.data.synthetic import BIKER, PlazaConfig, make_plaza_scene
 
@@ -158,3 +159,14 @@ def test_config_is_honoured() -> None:
     assert empty.tracks == [] and empty.fps == 5.0
     busy = make_plaza_scene(0, dataclasses.replace(SHORT, arrival_rate=1.0))
     assert len(busy.tracks_of(PEDESTRIAN)) > len(make_plaza_scene(0, SHORT).tracks_of(PEDESTRIAN))
+
+
+def test_semantic_map_without_simulation_matches_the_scene() -> None:
+    from predictors.data import catalog
+
+    scene = catalog.load_scene("synthetic:plaza-3")
+    labels, mpp = catalog.scene_semantic_map("synthetic:plaza-3")
+    np.testing.assert_array_equal(labels, scene.semantic_labels)
+    assert mpp == scene.meters_per_pixel
+    with pytest.raises(DataNotFoundError, match="unknown synthetic scene 'square'"):
+        catalog.scene_semantic_map("synthetic:square")

@@ -40,16 +40,36 @@ def _ind_folder(root: Path) -> Path:
     return _ind_module().resolve_ind_folder(require_folder(root, "ind"))
 
 
+def _plaza_seed(name: str) -> int:
+    """The seed of a plaza "video" name: ``plaza`` is seed 0, ``plaza-<seed>`` the others."""
+    if name == "plaza":
+        return 0
+    if name.startswith("plaza-") and name[6:].isdigit():
+        return int(name[6:])
+    raise DataNotFoundError(f"unknown synthetic scene {name!r}", ["plaza", "plaza-<seed>"])
+
+
 @functools.lru_cache(maxsize=8)
 def _synthetic_scene(name: str) -> Scene:
     """The embedded plaza by name; built once per process (it is deterministic)."""
     from predictors.data.synthetic import make_plaza_scene
 
-    if name == "plaza":
-        return make_plaza_scene(seed=0)
-    if name.startswith("plaza-") and name[6:].isdigit():
-        return make_plaza_scene(seed=int(name[6:]))
-    raise DataNotFoundError(f"unknown synthetic scene {name!r}", ["plaza", "plaza-<seed>"])
+    return make_plaza_scene(seed=_plaza_seed(name))
+
+
+def scene_semantic_map(scene_id: str, data_root: str | Path | None = None) -> tuple[np.ndarray, float] | None:
+    """A scene's (H, W) semantic labels and metres per pixel (None: it has no map).
+
+    The embedded plaza's map comes without simulating its walkers; other scenes are loaded.
+    """
+    dataset, name = parse_scene_id(scene_id)
+    if dataset == "synthetic":
+        _plaza_seed(name)  # an unknown name fails as load_scene would
+        from predictors.data.synthetic import plaza_semantic_map
+
+        return plaza_semantic_map()
+    scene = load_scene(scene_id, data_root)
+    return (scene.semantic_labels, scene.meters_per_pixel) if scene.has_semantic_map else None
 
 
 def list_scenes(dataset: str, data_root: str | Path | None = None) -> list[str]:

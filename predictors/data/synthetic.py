@@ -533,6 +533,15 @@ def _render(labels: np.ndarray, cfg: PlazaConfig, seed: int) -> np.ndarray:
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
+def plaza_semantic_map(config: PlazaConfig | None = None) -> tuple[np.ndarray, float]:
+    """The plaza's (H, W) semantic labels and metres per pixel, without simulating walkers.
+
+    The layout depends on the config only, so every seed of the plaza shares this map.
+    """
+    cfg = config if config is not None else PlazaConfig()
+    return _build_layout(cfg).labels, float(cfg.meters_per_pixel)
+
+
 def make_plaza_scene(seed: int = 0, config: PlazaConfig | None = None) -> Scene:
     """Build the synthetic plaza `Scene`: social-force tracks at the native fps, semantic map and image."""
     cfg = config if config is not None else PlazaConfig()

@@ -40,7 +40,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from predictors.data import sdd, sdd_processed
+from predictors.data import catalog, sdd, sdd_processed
 from predictors.data.errors import DataNotFoundError
 from predictors.data.root import resolve_data_root
 from predictors.data.scene import SEMANTIC_CLASSES, Scene
@@ -302,6 +302,20 @@ class SceneMaps:
                 raise ValueError(f"windows of {scene_id} disagree on metres per pixel: {np.unique(mpp)}")
             scales[scene_id] = float(mpp[0])
         return cls.from_sdd(data_root, scales, strict)
+
+    @classmethod
+    def from_catalog(cls, data_root: str | Path | None = None) -> SceneMaps:
+        """Any catalog scene id: SDD masks for ``sdd:`` ids, the scene's own map otherwise."""
+        sdd_maps: list[SceneMaps] = []
+
+        def resolve(scene_id: str) -> MapSource:
+            if scene_id.startswith("sdd:"):
+                if not sdd_maps:
+                    sdd_maps.append(cls.from_data_root(data_root))
+                return sdd_maps[0].source(scene_id)
+            return catalog.scene_semantic_map(scene_id, data_root)
+
+        return cls(resolve)
 
     @classmethod
     def from_scenes(cls, scenes: Iterable[Scene]) -> SceneMaps:

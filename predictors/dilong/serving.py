@@ -41,7 +41,14 @@ class DiLongPredictor:
         max_neighbours: int = 16,
         neighbour_radius: float = 20.0,
         batch_size: int = 256,
+        threads: int | None = None,
     ):
+        """``threads``: torch intra-op threads while forecasting (restored after each call); None
+        leaves torch's setting. Decoding is a long chain of small ops, and one thread is faster
+        than two whenever another process (an env worker, a training job) holds a core."""
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be None or at least 1, got {threads}")
+        self.threads = threads
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.is_file():
             hint = (
@@ -140,6 +147,20 @@ class DiLongPredictor:
             nb, nb_mask = self._batch_neighbours(history)
         key = self._scene_key(request.context)
         torch_gen = torch.Generator().manual_seed(int(generator.integers(2**63 - 1)))
+        previous = torch.get_num_threads()
+        if self.threads is not None and self.threads != previous:
+            torch.set_num_threads(self.threads)
+        try:
+            return Forecast(self._forecast(history, nb, nb_mask, key, num_samples, torch_gen))
+        finally:
+            if torch.get_num_threads() != previous:
+                torch.set_num_threads(previous)
+
+    def _forecast(
+        self, history: np.ndarray, nb: np.ndarray, nb_mask: np.ndarray, key: str, num_samples: int,
+        torch_gen: torch.Generator,
+    ) -> np.ndarray:  # fmt: skip
+        a = history.shape[0]
         out = np.empty((a, num_samples, self._pred_len, 2))
         for start in range(0, a, self.batch_size):
             sl = slice(start, start + self.batch_size)
@@ -155,7 +176,7 @@ class DiLongPredictor:
             }
             cells = self.net.predict(batch, num_samples, torch_gen).numpy().astype(np.float64)
             out[sl] = to_meters(cells, centres, self.spec)
-        return Forecast(out)
+        return out
 
 
 def _factory(**kwargs) -> DiLongPredictor:

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
 from predictors.data import catalog
-from predictors.data.windows import Windows
+from predictors.data.windows import WindowConfig, Windows
 from predictors.dilong.crops import CropSpec, SceneMaps, to_meters
 from predictors.dilong.dataset import WindowDataset
 from predictors.dilong.model import DiLongConfig, DiLongNet
@@ -47,8 +47,9 @@ class TrainConfig:
     """One training run. ``preset`` fills model, crop and optimiser sizes (see `PRESETS`)."""
 
     preset: str = "cpu"  # "cpu" (minutes on 2 cores) or "paper" (the paper's sizes, for a GPU)
-    dataset: str = "sdd"  # the processed SDD splits ("sdd-processed" windows)
+    dataset: str = "sdd"  # see TRAIN_DATASETS: the processed SDD splits, raw SDD, inD or the plaza
     setting: str = "long"  # "long" (1 fps, 5 + 30) or "short" (2.5 fps, 8 + 12)
+    window: dict = field(default_factory=dict)  # WindowConfig overrides (not for the fixed "sdd" files)
     out: str = "runs/dilong"  # output folder: checkpoints, metrics.csv, config.json
     epochs: int = 30
     batch_size: int = 16
@@ -68,6 +69,16 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+
+#: Training dataset -> the catalog windows it reads. ``sdd`` is the literature's processed splits
+#: (fixed 5 + 30 / 8 + 12 windows); the others are cut from scenes, so ``window`` may change the
+#: horizon (e.g. the horizon benchmark's 60 s windows from the raw SDD annotations).
+TRAIN_DATASETS: dict[str, str] = {
+    "sdd": "sdd-processed",
+    "sdd-raw": "sdd",
+    "ind": "ind",
+    "synthetic": "synthetic",
+}
 
 #: Presets: model/crop/optimiser sizes. ``cpu`` was chosen by the measured trade-off in the README.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -104,8 +115,16 @@ def resolve_config(config: TrainConfig, overrides: dict[str, Any] | None = None)
         raise ValueError(f"unknown preset {config.preset!r}; expected one of {sorted(PRESETS)}")
     if config.setting not in ("long", "short"):
         raise ValueError(f"unknown setting {config.setting!r}; expected 'long' or 'short'")
-    if config.dataset != "sdd":
-        raise ValueError(f"training supports dataset 'sdd' (the processed splits), got {config.dataset!r}")
+    if config.dataset not in TRAIN_DATASETS:
+        raise ValueError(
+            f"unknown training dataset {config.dataset!r}; expected one of {sorted(TRAIN_DATASETS)}"
+        )
+    if config.window and config.dataset == "sdd":
+        raise ValueError(
+            "window overrides need dataset sdd-raw, ind or synthetic: the processed SDD files fix the "
+            f"windows (got window={config.window})"
+        )
+    window_config(config)  # unknown window fields fail here, before any data is read
     preset = PRESETS[config.preset]
     explicit = overrides or {}
     values = config.to_dict()
@@ -128,6 +147,15 @@ def model_config(config: TrainConfig, obs_len: int, pred_len: int) -> DiLongConf
         raise ValueError(f"unknown model options {unknown}; DiLongConfig has {sorted(known)}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in {**base, **config.model}.items()}
     return DiLongConfig(**values)
+
+
+def window_config(config: TrainConfig) -> WindowConfig:
+    """The setting's window preset with the config's ``window`` overrides."""
+    known = {f.name for f in dataclasses.fields(WindowConfig)}
+    unknown = sorted(set(config.window) - known)
+    if unknown:
+        raise ValueError(f"unknown window options {unknown}; WindowConfig has {sorted(known)}")
+    return WindowConfig.preset(config.setting, **config.window)
 
 
 def crop_spec(config: TrainConfig) -> CropSpec:
@@ -236,7 +264,15 @@ def validate(net: DiLongNet, dataset: WindowDataset, indices: np.ndarray, sample
 
 # --------------------------------------------------------------------------- training
 def _load_split(config: TrainConfig, split: str) -> Windows:
-    return catalog.load_windows("sdd-processed", config.setting, split, config.data_root)
+    window = None if config.dataset == "sdd" else window_config(config)
+    return catalog.load_windows(TRAIN_DATASETS[config.dataset], config.setting, split, config.data_root,
+                                config=window)  # fmt: skip
+
+
+def _scene_maps(config: TrainConfig) -> SceneMaps:
+    if config.dataset in ("sdd", "sdd-raw"):
+        return SceneMaps.from_data_root(config.data_root)
+    return SceneMaps.from_catalog(config.data_root)
 
 
 def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
@@ -256,7 +292,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> P
         train_w = train_w.select(np.arange(min(len(train_w), config.max_train_windows)))
     spec = crop_spec(config)
     mcfg = model_config(config, train_w.obs_len, train_w.pred_len)
-    maps = SceneMaps.from_data_root(config.data_root)
+    maps = _scene_maps(config)
     train_ds = WindowDataset(train_w, maps, spec, augment=config.augment, seed=config.seed)
     val_ds = WindowDataset(val_w, maps, spec, augment=False, seed=config.seed)
     val_idx = np.random.default_rng([config.seed, 2]).permutation(len(val_w))[: config.val_max_windows]

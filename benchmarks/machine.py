@@ -1,0 +1,76 @@
+"""What a benchmark ran on, and the one way every benchmark writes its results.
+
+Each benchmark module of the suite writes ``<name>.json`` (a payload with ``benchmark``,
+``quick``, ``machine``, ``data`` and its own keys) and ``<name>.md`` (its ``markdown(payload)``)
+through `write_results`, so the README renderer can rebuild every table from the JSON alone.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import sys
+from pathlib import Path
+from typing import Any
+
+from predictors.atomic import atomic_write_json, atomic_write_text
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _memory_gib() -> float | None:
+    try:
+        pages, size = os.sysconf("SC_PHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+    return round(pages * size / 2**30, 1)
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, cores usable by this process, RAM, Python, torch and GPU (if any)."""
+    import torch
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "cpu": _cpu_model(),
+        "cores": cores,
+        "memory_gib": _memory_gib(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "platform": f"{platform.system()} {platform.release()}",
+    }
+
+
+def describe_machine(info: dict[str, Any]) -> str:
+    """One line for a README: ``2 cores of <cpu>, 24 GiB RAM, torch 2.13.0 (CPU)``."""
+    gpu = info.get("gpu") or "CPU"
+    mem = f", {info['memory_gib']:g} GiB RAM" if info.get("memory_gib") else ""
+    return (
+        f"{info['cores']} cores of {info['cpu']}{mem}, Python {info['python']}, torch {info['torch']} ({gpu})"
+    )
+
+
+def peak_rss_mb() -> float:
+    """Max resident set size of this process so far, MB (Linux reports KiB, macOS bytes)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 2**20 if sys.platform == "darwin" else rss / 1024
+
+
+def write_results(out: Path, name: str, payload: dict[str, Any], markdown: str) -> Path:
+    """Write ``out/<name>.json`` and ``out/<name>.md`` atomically; returns the JSON path."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.json"
+    atomic_write_json(path, payload)
+    atomic_write_text(out / f"{name}.md", markdown)
+    return path

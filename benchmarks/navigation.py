@@ -1,0 +1,507 @@
+"""Navigation: agents x forecasts on fixed episode manifests, and what a forecast is worth.
+
+Rows are (agent, forecast) pairs run on the same episodes of each manifest (the shipped
+``sdd-test``, SDD TrajNet test videos held apart from training, and ``plaza-5``, the embedded
+scene's held-apart seed): goal and social-force (no forecasts), forecast-MPC with none / cv /
+oracle / dilong, and every trained SB3 policy given with ``--policy LABEL=PATH.zip`` (its
+forecast and observation layout come from the model's saved run config). Per row: success,
+collision and timeout rates, time to goal and path length (over successes), personal-space
+share, each with a 95 % percentile-bootstrap interval over episodes (`agents.evaluation`).
+
+"Value of prediction": paired per-episode differences of success and collision between two rows
+on the same episodes (forecast-MPC dilong - cv, oracle - cv, oracle - dilong, cv - none, cv -
+goal; trained policies of one algorithm dilong - cv, cv - none, dilong - none), the mean with a
+paired bootstrap 95 % interval (episodes resampled, both rows together).
+
+Forecast-MPC with forecast "none" sees the kinematics observation only: the planner then
+extrapolates every agent at its observed velocity, so that row is the "no prediction beyond
+constant velocity now" reference. Without a data root ``sdd-test`` is skipped with a note.
+
+Writes ``navigation.json``, ``navigation.md``, ``navigation_rates.png`` and
+``navigation_deltas.png`` into ``--out``. ``--quick``: plaza-5 only, 4 episodes, goal and
+forecast-MPC with cv and oracle (no data needed; for CI).
+
+    python -m benchmarks.navigation [--data-root R] [--out DIR] [--max-episodes N]
+        [--policy LABEL=PATH.zip ...] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.machine import describe_machine, machine_info, write_results
+from dilong_env.tables import format_table
+
+NAME = "navigation"
+DEFAULT_MANIFESTS = ("sdd-test", "plaza-5")
+#: Planner rows of a full run, in table order.
+PLANNER_ROWS = (
+    ("goal", "none"),
+    ("social-force", "none"),
+    ("forecast-mpc", "none"),
+    ("forecast-mpc", "cv"),
+    ("forecast-mpc", "oracle"),
+    ("forecast-mpc", "dilong"),
+)
+QUICK_ROWS = (("goal", "none"), ("forecast-mpc", "cv"), ("forecast-mpc", "oracle"))
+QUICK_EPISODES = 4
+#: Paired planner comparisons (a - b), by row label.
+PLANNER_DELTAS = (
+    ("forecast-mpc+dilong", "forecast-mpc+cv"),
+    ("forecast-mpc+oracle", "forecast-mpc+cv"),
+    ("forecast-mpc+oracle", "forecast-mpc+dilong"),
+    ("forecast-mpc+cv", "forecast-mpc+none"),
+    ("forecast-mpc+cv", "goal"),
+)
+#: Forecast pairs (a - b) compared among trained policies of the same algorithm.
+TRAINED_DELTAS = (("dilong", "cv"), ("cv", "none"), ("dilong", "none"), ("oracle", "cv"))
+DELTA_METRICS = ("success", "collision")
+#: Aggregate keys a record carries (each with ``<key>_ci``) and the per-episode keys kept.
+METRICS = ("success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length")
+METRICS += ("personal_share", "intimate_share", "min_distance")
+EPISODE_KEYS = ("success", "collision", "timeout", "time_to_goal", "path_length", "personal_share")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One benchmark row: an agent (planner name or trained model) with its forecast."""
+
+    label: str
+    agent: str
+    forecast: str
+    path: str | None = None  # trained model .zip / run folder
+    algo: str | None = None  # trained: ppo / sac
+    total_steps: int | None = None  # trained: its training budget
+    checkpoint: str | None = None  # trained with dilong: the checkpoint its run used, if it named one
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+
+def row_label(agent: str, forecast: str) -> str:
+    """``goal``, ``social-force`` (their forecast is always none) or ``forecast-mpc+cv``."""
+    return agent if agent in ("goal", "social-force") else f"{agent}+{forecast}"
+
+
+def planner_rows(quick: bool) -> list[Row]:
+    return [Row(row_label(a, f), a, f) for a, f in (QUICK_ROWS if quick else PLANNER_ROWS)]
+
+
+def trained_row(label: str, path: str) -> Row:
+    """A row for a trained SB3 model; its forecast is the one of its training run."""
+    from agents.training import FORECASTS, trained_run_config
+
+    run = trained_run_config(path)  # FileNotFoundError when absent
+    if run is None:
+        raise ValueError(
+            f"{path}: no train_config.json beside the model, so its forecast is unknown "
+            "(evaluate it with `dilong agent eval --forecast ...` instead)"
+        )
+    if run["forecast"] not in FORECASTS:
+        raise ValueError(f"{path}: unknown forecast {run['forecast']!r} in its run config")
+    checkpoint = (run.get("env_config") or {}).get("predictor_kwargs", {}).get("checkpoint")
+    return Row(label, label, run["forecast"], str(path), run.get("algo"), run.get("total_steps"), checkpoint)
+
+
+# --------------------------------------------------------------------------- statistics
+def paired_delta(
+    a: Sequence[dict[str, Any]],
+    b: Sequence[dict[str, Any]],
+    metric: str,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, Any]:
+    """Mean of ``a[metric] - b[metric]`` over the episodes both ran, with a paired bootstrap CI.
+
+    Episodes are matched by ``(scene, index)``; booleans count as 0 / 1 and episodes where either
+    value is missing are left out. The interval resamples episodes (both rows of an episode
+    together) with a generator seeded by ``seed``. Returns ``{"delta", "delta_ci", "n"}`` (None
+    and None without common episodes).
+    """
+    from agents.evaluation import bootstrap_ci
+
+    by_key = {(r.get("scene"), r["index"]): r for r in b}
+    diffs = []
+    for r in a:
+        other = by_key.get((r.get("scene"), r["index"]))
+        if other is None or r.get(metric) is None or other.get(metric) is None:
+            continue
+        diffs.append(float(r[metric]) - float(other[metric]))
+    if not diffs:
+        return {"delta": None, "delta_ci": None, "n": 0}
+    ci = bootstrap_ci(diffs, n_boot, seed, level)
+    return {"delta": float(np.mean(diffs)), "delta_ci": ci, "n": len(diffs)}
+
+
+def delta_pairs(rows: Sequence[Row]) -> list[tuple[str, Row, Row]]:
+    """(name, a, b) comparisons available among ``rows``: planners, then trained policies by algorithm."""
+    by_label = {r.label: r for r in rows}
+    out = []
+    for la, lb in PLANNER_DELTAS:
+        if la in by_label and lb in by_label:
+            out.append((f"{la} - {lb}", by_label[la], by_label[lb]))
+    trained = [r for r in rows if r.path is not None]
+    for fa, fb in TRAINED_DELTAS:
+        for ra in trained:
+            for rb in trained:
+                if ra.forecast == fa and rb.forecast == fb and ra.algo == rb.algo:
+                    out.append((f"{ra.label} ({fa}) - {rb.label} ({fb})", ra, rb))
+    return out
+
+
+def compute_deltas(
+    manifest: str, rows: Sequence[Row], episodes: dict[str, list[dict]], seed: int = 0
+) -> list[dict[str, Any]]:
+    """One delta record per available comparison whose two rows both ran on ``manifest``."""
+    out = []
+    for name, a, b in delta_pairs(rows):
+        if a.label not in episodes or b.label not in episodes:
+            continue
+        rec: dict[str, Any] = {"manifest": manifest, "comparison": name, "a": a.label, "b": b.label}
+        for metric in DELTA_METRICS:
+            d = paired_delta(episodes[a.label], episodes[b.label], metric, seed=seed)
+            rec[metric], rec[f"{metric}_ci"], rec["n_episodes"] = d["delta"], d["delta_ci"], d["n"]
+        out.append(rec)
+    return out
+
+
+# --------------------------------------------------------------------------- running
+def cap_episodes(episodes: Sequence[Any], n: int | None) -> list[Any]:
+    """At most ``n`` episodes, taken round-robin over the scenes (so a cap still covers every scene),
+    in manifest order."""
+    if n is None or n >= len(episodes):
+        return list(episodes)
+    queues: dict[str, list[int]] = {}
+    for i, e in enumerate(episodes):
+        queues.setdefault(e.scene, []).append(i)
+    chosen: list[int] = []
+    while len(chosen) < n:
+        for q in queues.values():
+            if q and len(chosen) < n:
+                chosen.append(q.pop(0))
+    return [episodes[i] for i in sorted(chosen)]
+
+
+def _policy(row: Row) -> Any:
+    from agents.planners import make_policy
+
+    if row.path is None:
+        return make_policy(row.agent)
+    from agents.training import SB3Policy
+
+    return SB3Policy.from_path(row.path, name=row.label)
+
+
+def run_row(
+    row: Row,
+    episodes: list,
+    data_root: str | None,
+    seed: int,
+    mode: str = "replay",
+    checkpoint: str | None = None,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Aggregate and per-episode records of one row on ``episodes`` (the `dilong agent eval` path)."""
+    from agents.evaluation import aggregate, eval_env_config, run_episodes
+    from dilong_env.env import DiLongCrowdEnv
+
+    config = eval_env_config(
+        episodes,
+        row.forecast,
+        data_root=data_root,
+        mode=mode,
+        checkpoint=(row.checkpoint or checkpoint) if row.forecast == "dilong" else None,
+        trained_policy=row.path,
+    )
+    policy = _policy(row)
+    env = DiLongCrowdEnv(config=config)
+    try:
+        records = run_episodes(env, policy, episodes, seed=seed, progress=False)
+    finally:
+        env.close()
+    return aggregate(records, seed=seed), records
+
+
+def _ci(rec: dict, key: str, fmt: str = "{:.2f}") -> str:
+    v, ci = rec.get(key), rec.get(f"{key}_ci")
+    if v is None:
+        return "-"
+    text = fmt.format(v)
+    return text + (f" [{fmt.format(ci[0])}, {fmt.format(ci[1])}]" if ci else "")
+
+
+def _agent(rec: dict) -> str:
+    """The agent column: the planner, or a trained policy's label with its algorithm."""
+    return rec["agent"] + (f" ({rec['algo']})" if rec.get("algo") else "")
+
+
+def summary_line(rec: dict) -> str:
+    """One printable line per (manifest, row)."""
+    return (
+        f"{rec['manifest']}: {rec['label']:<22} success {_ci(rec, 'success_rate')}, "
+        f"collision {_ci(rec, 'collision_rate')}, time to goal (s) {_ci(rec, 'time_to_goal', '{:.1f}')} "
+        f"({rec['n_episodes']} episodes, {rec['seconds']:.1f} s)"
+    )
+
+
+def delta_line(d: dict) -> str:
+    return (
+        f"{d['manifest']}: {d['comparison']}: success {_ci(d, 'success', '{:+.2f}')}, "
+        f"collision {_ci(d, 'collision', '{:+.2f}')} ({d['n_episodes']} paired episodes)"
+    )
+
+
+def run(
+    manifests: Sequence[str],
+    rows: Sequence[Row],
+    data_root: str | None,
+    seed: int = 0,
+    max_episodes: int | None = None,
+    mode: str = "replay",
+    checkpoint: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run every row on every manifest; the payload's ``records``, ``deltas``, ``data`` and ``notes``."""
+    from tqdm.auto import tqdm
+
+    from agents.evaluation import resolve_manifest
+    from dilong_env.episodes import read_manifest
+
+    notes: list[str] = []
+    plan = []
+    for name in manifests:
+        path = resolve_manifest(name)
+        episodes = cap_episodes(read_manifest(path), max_episodes)
+        if any(e.scene.split(":", 1)[0] != "synthetic" for e in episodes) and not data_root:
+            notes.append(f"{name}: skipped, its scenes need a data root (--data-root or $DILONG_DATA_ROOT)")
+            print(f"note: {notes[-1]}")
+            continue
+        plan.append((name, episodes))
+    records: list[dict[str, Any]] = []
+    per_episode: dict[str, dict[str, list[dict]]] = {name: {} for name, _ in plan}
+    pairs = [(name, eps, row) for name, eps in plan for row in rows]
+    bar = tqdm(pairs, desc="navigation", unit="row", disable=not progress)
+    for name, episodes, row in bar:
+        bar.set_postfix_str(f"{name} {row.label}")
+        t0 = time.perf_counter()
+        try:
+            agg, eps = run_row(row, episodes, data_root, seed, mode, checkpoint)
+        except (FileNotFoundError, ValueError, RuntimeError) as exc:
+            notes.append(f"{name}: {row.label} left out ({exc})")
+            tqdm.write(f"note: {notes[-1]}")
+            continue
+        per_episode[name][row.label] = eps
+        rec = {"manifest": name, **row.to_dict(), "n_episodes": agg["n_episodes"]}
+        for key in METRICS:
+            rec[key], rec[f"{key}_ci"] = agg.get(key), agg.get(f"{key}_ci")
+        rec["seconds"] = round(time.perf_counter() - t0, 2)
+        rec["episodes"] = {k: [e.get(k) for e in eps] for k in ("scene", "index", *EPISODE_KEYS)}
+        records.append(rec)
+        tqdm.write(summary_line(rec))
+    bar.close()
+    deltas = [d for name, _ in plan for d in compute_deltas(name, rows, per_episode[name], seed)]
+    parts = [f"{n}: {len(eps)} episodes of {', '.join(sorted({e.scene for e in eps}))}" for n, eps in plan]
+    data = "; ".join(parts) + f" ({mode} mode, episode i reset with seed {seed} + i)"
+    if not plan:
+        data = "no manifest ran"
+    return {"records": records, "deltas": deltas, "data": data, "notes": notes}
+
+
+# --------------------------------------------------------------------------- reporting
+def markdown(payload: dict[str, Any]) -> str:
+    """Tables of the rows per manifest and of the paired deltas, from the payload alone."""
+    out = []
+    machine = payload.get("machine")
+    head = f"Navigation benchmark{' (quick)' if payload.get('quick') else ''}: {payload.get('data', '')}."
+    out.append(head + (f" Machine: {describe_machine(machine)}." if machine else "") + "\n")
+    headers = ["agent", "forecast", "success", "collision", "timeout", "time to goal (s)",
+               "path length (m)", "personal-space share"]  # fmt: skip
+    records = payload.get("records", [])
+    for manifest in dict.fromkeys(r["manifest"] for r in records):
+        rows = [r for r in records if r["manifest"] == manifest]
+        n = rows[0].get("n_episodes")
+        out.append(f"**{manifest}** ({n} episodes; mean [95 % bootstrap CI]; time and path over successes)\n")
+        table = [
+            [_agent(r), r["forecast"], _ci(r, "success_rate"), _ci(r, "collision_rate"),
+             _ci(r, "timeout_rate"), _ci(r, "time_to_goal", "{:.1f}"), _ci(r, "path_length", "{:.1f}"),
+             _ci(r, "personal_share")]
+            for r in rows
+        ]  # fmt: skip
+        out.append(format_table(headers, table, markdown=True))
+        out.append("")
+    deltas = payload.get("deltas", [])
+    if deltas:
+        out.append("**Value of prediction** (paired per-episode differences a - b on the same episodes; "
+                   "mean [95 % paired bootstrap CI])\n")  # fmt: skip
+        table = [[d["manifest"], d["comparison"], d["n_episodes"], _ci(d, "success", "{:+.2f}"),
+                  _ci(d, "collision", "{:+.2f}")] for d in deltas]  # fmt: skip
+        out.append(format_table(["manifest", "a - b", "episodes", "Δ success", "Δ collision"], table,
+                                markdown=True))  # fmt: skip
+        out.append("")
+    for note in payload.get("notes", []):
+        out.append(f"- {note}")
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _save(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from predictors.atomic import atomic_path
+
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def _err(values: list[float | None], cis: list[list[float] | None]) -> np.ndarray:
+    lo = [0.0 if v is None or c is None else v - c[0] for v, c in zip(values, cis, strict=True)]
+    hi = [0.0 if v is None or c is None else c[1] - v for v, c in zip(values, cis, strict=True)]
+    return np.array([lo, hi])
+
+
+def plot_rates(records: list[dict], path: Path) -> None:
+    """Grouped bars of success and collision rate with CI error bars, one panel per manifest."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    manifests = list(dict.fromkeys(r["manifest"] for r in records)) or ["(none)"]
+    fig, axes = plt.subplots(1, len(manifests), figsize=(1.2 + 5.5 * len(manifests), 3.8), squeeze=False)
+    for ax, manifest in zip(axes[0], manifests, strict=True):
+        rows = [r for r in records if r["manifest"] == manifest]
+        x = np.arange(len(rows))
+        for k, (key, colour) in enumerate((("success_rate", "#3b8c4a"), ("collision_rate", "#c4453b"))):
+            vals = [r.get(key) for r in rows]
+            ax.bar(x + (k - 0.5) * 0.38, [v or 0.0 for v in vals], 0.38, color=colour,
+                   yerr=_err(vals, [r.get(f"{key}_ci") for r in rows]), capsize=3,
+                   label=key.replace("_rate", ""))  # fmt: skip
+        ax.set_xticks(x, [r["label"] for r in rows], rotation=30, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("rate (95 % CI)")
+        n = rows[0]["n_episodes"] if rows else 0
+        ax.set_title(f"{manifest} ({n} episodes)")
+        ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def plot_deltas(deltas: list[dict], path: Path) -> None:
+    """Horizontal bars of the paired success / collision deltas with their CIs, one panel per manifest."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    manifests = list(dict.fromkeys(d["manifest"] for d in deltas)) or ["(none)"]
+    height = 1.5 + 0.45 * max([sum(d["manifest"] == m for d in deltas) for m in manifests] + [1])
+    fig, axes = plt.subplots(1, len(manifests), figsize=(6.5 * len(manifests), height), squeeze=False)
+    for ax, manifest in zip(axes[0], manifests, strict=True):
+        rows = [d for d in deltas if d["manifest"] == manifest]
+        y = np.arange(len(rows))
+        for k, (key, colour) in enumerate((("success", "#3b8c4a"), ("collision", "#c4453b"))):
+            vals = [d.get(key) for d in rows]
+            ax.barh(y + (k - 0.5) * 0.38, [v or 0.0 for v in vals], 0.38, color=colour,
+                    xerr=_err(vals, [d.get(f"{key}_ci") for d in rows]), capsize=3,
+                    label=f"Δ {key}")  # fmt: skip
+        ax.set_yticks(y, [d["comparison"] for d in rows], fontsize=8)
+        ax.invert_yaxis()
+        ax.axvline(0.0, color="black", lw=0.8)
+        ax.set_xlim(-1.05, 1.05)
+        ax.set_xlabel("paired difference a - b (95 % CI)")
+        ax.set_title(f"value of prediction, {manifest}")
+        ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="folder for the files")
+    parser.add_argument("--quick", action="store_true", help="plaza-5, 4 episodes, 3 rows (for CI)")
+    parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
+    parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
+    parser.add_argument("--manifests", nargs="+", default=list(DEFAULT_MANIFESTS),
+                        help="shipped manifest names or paths (default: sdd-test plaza-5)")  # fmt: skip
+    parser.add_argument("--max-episodes", type=int, default=None, help="at most N episodes per manifest")
+    parser.add_argument("--rows", nargs="+", default=None, choices=[row_label(a, f) for a, f in PLANNER_ROWS],
+                        help="planner rows to run (default: all; --quick: 3 of them)")  # fmt: skip
+    parser.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        metavar="LABEL=PATH.zip",
+        help="a trained SB3 model (repeatable); its forecast comes from its run config",
+    )
+    parser.add_argument("--checkpoint", default=None, help="Di-Long checkpoint (default: the shipped one)")
+    parser.add_argument("--mode", choices=["replay", "reactive"], default="replay")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    if args.max_episodes is not None and args.max_episodes < 1:
+        parser.error("--max-episodes must be at least 1")
+    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT") or None
+    manifests, max_episodes = args.manifests, args.max_episodes
+    rows = planner_rows(args.quick)
+    if args.rows is not None:
+        rows = [r for r in planner_rows(quick=False) if r.label in args.rows]
+    notes: list[str] = []
+    if args.quick:
+        manifests, max_episodes = ["plaza-5"], min(max_episodes or QUICK_EPISODES, QUICK_EPISODES)
+    else:
+        from predictors.dilong.serving import DEFAULT_CHECKPOINT
+
+        if args.checkpoint is None and not DEFAULT_CHECKPOINT.is_file():
+            rows = [r for r in rows if r.forecast != "dilong"]
+            notes.append(f"forecast-mpc+dilong left out: no --checkpoint and no shipped {DEFAULT_CHECKPOINT}")
+            print(f"note: {notes[-1]}")
+    for item in args.policy:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            parser.error(f"--policy wants LABEL=PATH.zip, got {item!r}")
+        try:
+            rows.append(trained_row(label, path))
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+    budgets = {(r.algo, r.total_steps) for r in rows if r.path is not None}
+    if len({a for a, _ in budgets}) < len(budgets):
+        notes.append(f"trained policies of one algorithm have different training budgets: {sorted(budgets)}")
+        print(f"note: {notes[-1]}")
+
+    t0 = time.perf_counter()
+    result = run(manifests, rows, data_root, args.seed, max_episodes, args.mode, args.checkpoint,
+                 progress=not args.no_progress)  # fmt: skip
+    for d in result["deltas"]:
+        print(delta_line(d))
+    rates, deltas = f"{NAME}_rates.png", f"{NAME}_deltas.png"
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot_rates(result["records"], args.out / rates)
+    plot_deltas(result["deltas"], args.out / deltas)
+    payload = {
+        "benchmark": NAME,
+        "quick": bool(args.quick),
+        "machine": machine_info(),
+        "data": result["data"],
+        "plots": [rates, deltas],
+        "rows": [r.to_dict() for r in rows],
+        "records": result["records"],
+        "deltas": result["deltas"],
+        "notes": notes + result["notes"],
+        "seed": args.seed,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    path = write_results(args.out, NAME, payload, markdown(payload))
+    print(f"navigation: {len(result['records'])} rows in {payload['seconds']} s; wrote {path}, "
+          f"{NAME}.md, {rates} and {deltas}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

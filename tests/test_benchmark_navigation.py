@@ -1,0 +1,119 @@
+"""The navigation benchmark: a quick run's files, and the paired deltas on hand-made records."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks import navigation
+from benchmarks.navigation import Row, compute_deltas, delta_pairs, paired_delta
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def episodes(successes: list[int], collisions: list[int], scene: str = "synthetic:plaza-5") -> list[dict]:
+    return [
+        {"scene": scene, "index": i, "success": bool(s), "collision": bool(c)}
+        for i, (s, c) in enumerate(zip(successes, collisions, strict=True))
+    ]
+
+
+def test_identical_rows_give_zero_delta_with_zero_interval() -> None:
+    a = episodes([1, 0, 1, 1], [0, 1, 0, 0])
+    d = paired_delta(a, [dict(r) for r in a], "success")
+    assert d == {"delta": 0.0, "delta_ci": [0.0, 0.0], "n": 4}
+
+
+def test_paired_delta_known_answer() -> None:
+    a = episodes([1, 1, 1, 0], [0, 0, 0, 1])
+    b = episodes([0, 1, 0, 0], [1, 0, 1, 1])
+    s = paired_delta(a, b, "success", n_boot=500, seed=1)
+    c = paired_delta(a, b, "collision", n_boot=500, seed=1)
+    assert s["delta"] == pytest.approx(0.5) and c["delta"] == pytest.approx(-0.5)
+    assert s["delta_ci"][0] <= 0.5 <= s["delta_ci"][1] and 0.0 <= s["delta_ci"][0] and s["delta_ci"][1] <= 1.0
+    assert c["delta_ci"][0] <= -0.5 <= c["delta_ci"][1]
+    # a constant paired difference has no spread, whatever the rates themselves are
+    shifted = paired_delta(episodes([1, 1, 1], [0, 0, 0]), episodes([0, 0, 0], [0, 0, 0]), "success")
+    assert shifted["delta"] == 1.0 and shifted["delta_ci"] == [1.0, 1.0]
+
+
+def test_paired_delta_matches_episodes_not_positions() -> None:
+    a = episodes([1, 0, 1], [0, 0, 0])
+    b = list(reversed(episodes([1, 0, 1], [0, 0, 0])))  # same outcomes, other order
+    assert paired_delta(a, b, "success")["delta"] == 0.0
+    assert paired_delta(a, b[:1], "success")["n"] == 1  # only common episodes count
+    other_scene = episodes([0, 0, 0], [0, 0, 0], scene="sdd:gates/video2")
+    assert paired_delta(a, other_scene, "success") == {"delta": None, "delta_ci": None, "n": 0}
+
+
+def test_delta_pairs_cover_planners_and_trained_policies() -> None:
+    rows = navigation.planner_rows(quick=False)
+    rows += [
+        Row("ppo-none", "ppo-none", "none", "a.zip", "ppo", 1000),
+        Row("ppo-cv", "ppo-cv", "cv", "b.zip", "ppo", 1000),
+        Row("ppo-dilong", "ppo-dilong", "dilong", "c.zip", "ppo", 1000),
+        Row("sac-cv", "sac-cv", "cv", "d.zip", "sac", 1000),
+    ]
+    names = [name for name, _, _ in delta_pairs(rows)]
+    assert "forecast-mpc+dilong - forecast-mpc+cv" in names
+    assert "forecast-mpc+oracle - forecast-mpc+cv" in names
+    assert "forecast-mpc+cv - forecast-mpc+none" in names
+    assert "ppo-dilong (dilong) - ppo-cv (cv)" in names and "ppo-cv (cv) - ppo-none (none)" in names
+    assert not any("sac-cv" in n for n in names)  # no other sac policy to pair with
+    per_episode = {"forecast-mpc+cv": episodes([1, 0], [0, 1]), "goal": episodes([0, 0], [1, 1])}
+    deltas = compute_deltas("plaza-5", rows, per_episode)
+    assert [d["comparison"] for d in deltas] == ["forecast-mpc+cv - goal"]  # the others did not run
+    assert deltas[0]["success"] == 0.5 and deltas[0]["collision"] == -0.5
+
+
+def test_quick_run_writes_results(tmp_path: Path, cache_dir: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "results"
+    assert navigation.main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "plaza-5: forecast-mpc+cv" in printed and "wrote" in printed
+
+    payload = json.loads((out / "navigation.json").read_text())
+    for key in ("benchmark", "quick", "machine", "data", "plots", "records", "deltas"):
+        assert key in payload
+    assert payload["benchmark"] == "navigation" and payload["quick"] is True
+    assert "plaza-5" in payload["data"]
+    labels = [r["label"] for r in payload["records"]]
+    assert labels == ["goal", "forecast-mpc+cv", "forecast-mpc+oracle"]
+    for rec in payload["records"]:
+        assert rec["manifest"] == "plaza-5" and rec["n_episodes"] == navigation.QUICK_EPISODES
+        for key in ("success_rate", "collision_rate", "timeout_rate", "personal_share"):
+            value, (lo, hi) = rec[key], rec[f"{key}_ci"]
+            assert 0.0 <= lo <= value <= hi <= 1.0
+        assert rec["success_rate"] + rec["collision_rate"] + rec["timeout_rate"] == pytest.approx(1.0)
+        assert len(rec["episodes"]["success"]) == navigation.QUICK_EPISODES
+
+    comparisons = {d["comparison"]: d for d in payload["deltas"]}
+    assert set(comparisons) == {"forecast-mpc+oracle - forecast-mpc+cv", "forecast-mpc+cv - goal"}
+    for d in comparisons.values():
+        assert d["n_episodes"] == navigation.QUICK_EPISODES
+        for metric in ("success", "collision"):
+            lo, hi = d[f"{metric}_ci"]
+            assert -1.0 <= lo <= d[metric] <= hi <= 1.0
+
+    assert payload["plots"] == ["navigation_rates.png", "navigation_deltas.png"]
+    for name in payload["plots"]:
+        data = (out / name).read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 1000
+
+    text = navigation.markdown(payload)
+    assert text == (out / "navigation.md").read_text()
+    for name in ("goal", "forecast-mpc", "cv", "oracle", "Value of prediction", "[", "|"):
+        assert name in text
+    for comparison in comparisons:
+        assert comparison in text
+
+
+def test_episode_cap_covers_every_scene() -> None:
+    from dilong_env.episodes import Episode
+
+    eps = [Episode(s, 0.0, (0.0, 0.0), (1.0, 1.0), 10.0) for s in ["a"] * 4 + ["b"] * 4 + ["c"] * 2]
+    capped = navigation.cap_episodes(eps, 5)
+    assert [e.scene for e in capped] == ["a", "a", "b", "b", "c"]
+    assert navigation.cap_episodes(eps, None) == eps and navigation.cap_episodes(eps, 50) == eps
