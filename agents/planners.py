@@ -279,7 +279,8 @@ class ForecastMPCPolicy(_BasePolicy):
     slowed near the goal. Each is rolled out from the robot's velocity under the acceleration
     limit and scored as `ForecastMPCConfig` documents; the best one is the command. Everything
     is vectorised over candidates x agents x samples x steps. The rollout is holonomic; with
-    unicycle actions the command is followed through `unicycle_action`, turning first.
+    unicycle actions the command is followed through `unicycle_action`, turning first. Risk
+    after a rollout reaches the goal radius is ignored: the episode would have ended there.
 
     By default the rollout covers 6 s at 0.4 s steps rather than the whole forecast at its own
     steps (``horizon_s=None, step_s=None``): at 1 fps a walker crossing at 2.5 m/s relative speed
@@ -313,6 +314,7 @@ class ForecastMPCPolicy(_BasePolicy):
         super().reset(env)
         self.max_accel = float(env.config["action"]["max_acceleration"])
         self.forecast_interval = float(env.config["forecast"]["interval"])
+        self.goal_radius = float(env.config["episode"]["goal_radius"])
         cfg = self.cfg
         angles = 2.0 * np.pi * np.arange(cfg.n_headings) / cfg.n_headings
         self._unit = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # relative to the goal direction
@@ -404,6 +406,10 @@ class ForecastMPCPolicy(_BasePolicy):
         in_progress[0] = True
         to_goal = np.hypot(*(view.goal - robot[:, in_progress]).transpose(2, 0, 1))  # (K, Mp)
         progress = (d0 - to_goal.min(axis=1)) / (self.preferred_speed * cfg.progress_horizon_s)
+        # the episode ends where a rollout reaches the goal: what lies beyond (a wall behind a goal
+        # at a doorway, someone passing behind it) must not count against getting there
+        at_goal = np.hypot(*(view.goal - robot).transpose(2, 0, 1)) < self.goal_radius  # (K, M)
+        alive = ~np.logical_or.accumulate(at_goal, axis=1)
         risk = np.zeros(len(cands))
         age = 0.0
         if len(view.positions):
@@ -417,17 +423,20 @@ class ForecastMPCPolicy(_BasePolicy):
                 p_cv = _hit_probability(robot[:, near], cv[:, None], np.ones((len(cv), 1)), reach)
                 p_agent[:, :, near] = np.maximum(p_agent[:, :, near], p_cv)
             p_any = 1.0 - np.prod(1.0 - np.minimum(p_agent, 1.0), axis=1)  # (K, M)
-            risk = (p_any * np.exp(-times / cfg.discount_s)[None]).max(axis=1)
+            risk = (p_any * alive * np.exp(-times / cfg.discount_s)[None]).max(axis=1)
         effort = np.hypot(*(cands - view.velocity).T) / self.max_speed
-        blocked = self._obstacle_risk(robot, times, view.ranges)
+        blocked = self._obstacle_risk(robot, times, view.ranges, alive)
         score = progress - cfg.w_collision * risk - cfg.w_obstacle * blocked - cfg.w_effort * effort
         return cands, score, risk, age
 
-    def _obstacle_risk(self, robot: np.ndarray, times: np.ndarray, ranges: np.ndarray | None) -> np.ndarray:
+    def _obstacle_risk(
+        self, robot: np.ndarray, times: np.ndarray, ranges: np.ndarray | None, alive: np.ndarray | None = None
+    ) -> np.ndarray:
         """(K,) discounted indicator that a rollout (K, M, 2) touches a scanned obstacle point.
 
         Each ray that hit something gives one obstacle surface point; the robot's rolled-out
-        centre must keep its radius plus ``obstacle_margin`` from all of them.
+        centre must keep its radius plus ``obstacle_margin`` from all of them. Rollout points
+        where ``alive`` (K, M) is False (the goal was reached before) do not count.
         """
         if ranges is None or len(ranges) == 0:
             return np.zeros(len(robot))
@@ -440,6 +449,8 @@ class ForecastMPCPolicy(_BasePolicy):
         d2 = ((robot[:, :, None, :] - pts[None, None]) ** 2).sum(axis=-1).min(axis=2)  # (K, M)
         hit = d2 < (self.robot_radius + self.cfg.obstacle_margin) ** 2
         hit[:, 0] = False  # where the robot is now: touching already is the env's business
+        if alive is not None:
+            hit &= alive
         return (hit * np.exp(-times / self.cfg.discount_s)[None]).max(axis=1)
 
     def act(self, obs: dict, env: Any) -> np.ndarray:

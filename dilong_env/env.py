@@ -194,7 +194,10 @@ class DiLongCrowdEnv(gym.Env):
         if ep_cfg["protocol"] == "replace":
             if assets.episode_candidates is None:
                 assets.episode_candidates = _ReplayWithFreeStartGoal(assets)
-            return sample_replace_episode(assets.episode_candidates, scene_id, rng, ep_cfg)
+            return sample_replace_episode(
+                assets.episode_candidates, scene_id, rng, ep_cfg,
+                preferred_speed=self.config["robot"]["preferred_speed"],
+            )  # fmt: skip
         return sample_random_episode(
             scene_id,
             assets.free_space,
@@ -238,6 +241,9 @@ class DiLongCrowdEnv(gym.Env):
         self._goal = np.array(episode.goal, np.float64)
         start = np.array(episode.start, np.float64)
         heading = float(np.arctan2(*(self._goal - start)[::-1]))
+        # a fresh pymunk space per episode (a few ms): a reused one keeps internal state (its
+        # spatial index, cached contacts) that made the same episode differ after other episodes
+        assets.world = World(assets.world.obstacles, assets.world.bounds_m, assets.world.config)
         assets.world.reset_robot(start, heading)
         self._heading = heading
         self._robot_pos = start.copy()

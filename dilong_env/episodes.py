@@ -76,41 +76,55 @@ class Episode:
 
 
 def sample_replace_episode(
-    replay, scene_id: str, rng: np.random.Generator, episode_cfg: dict, seed: int | None = None
+    replay,
+    scene_id: str,
+    rng: np.random.Generator,
+    episode_cfg: dict,
+    seed: int | None = None,
+    preferred_speed: float | None = None,
 ) -> Episode:
-    """The robot replaces a pedestrian drawn uniformly among long enough tracks."""
+    """The robot replaces a pedestrian drawn uniformly among long enough tracks.
+
+    With ``preferred_speed`` (m/s), tracks whose time limit would not let the robot cover the
+    straight start-goal distance at that speed are left out (a jogger's 25 m in 14 s, or a track
+    cut by the recording's end): no planner could succeed there, so they measure nothing.
+    """
     spans = replay.spans
     labels = np.asarray(replay.labels)
     candidates = []
-    starts, goals = [], []
+    starts, goals, limits = [], [], []
     for i in np.flatnonzero(labels == PEDESTRIAN):
         t0, t1 = float(spans[i, 0]), float(spans[i, 1])
         if t1 - t0 < episode_cfg["min_track_duration"]:
             continue
         pos, valid = replay.positions_at(np.array([i]), np.array([t0, t1]))
-        if not valid.all() or np.linalg.norm(pos[0, 1] - pos[0, 0]) < episode_cfg["min_displacement"]:
+        dist = float(np.linalg.norm(pos[0, 1] - pos[0, 0]))
+        if not valid.all() or dist < episode_cfg["min_displacement"]:
+            continue
+        # the recording ends at replay.t_end: past it the scene is empty, so the limit stops there
+        limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0), replay.t_end - t0)
+        if preferred_speed is not None and limit * preferred_speed < dist:
             continue
         candidates.append(i)
         starts.append(pos[0, 0])
         goals.append(pos[0, 1])
+        limits.append(limit)
     if not candidates:
         raise ValueError(
             f"scene {scene_id!r} has no pedestrian track of at least {episode_cfg['min_track_duration']} s "
-            f"and {episode_cfg['min_displacement']} m for the robot to replace; lower "
+            f"and {episode_cfg['min_displacement']} m (reachable in its time limit) for the robot to "
+            "replace; lower "
             "episode.min_track_duration "
             "or episode.min_displacement, or use episode.protocol='random'"
         )
     k = int(rng.integers(len(candidates)))
     i = candidates[k]
-    t0, t1 = float(spans[i, 0]), float(spans[i, 1])
-    # the recording ends at replay.t_end: past it the scene is empty, so the limit stops there
-    limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0), replay.t_end - t0)
     return Episode(
         scene=scene_id,
-        start_time=t0,
+        start_time=float(spans[i, 0]),
         start=(float(starts[k][0]), float(starts[k][1])),
         goal=(float(goals[k][0]), float(goals[k][1])),
-        time_limit=float(limit),
+        time_limit=float(limits[k]),
         replaced_agent=int(replay.agent_ids[i]),
         seed=seed,
         protocol="replace",

@@ -278,3 +278,45 @@ def test_agents_appearing_on_the_robot_pass_through_it() -> None:
             break
     assert was_ghost
     assert not [c for c in env._stats.contacts if c["other_id"] == int(replay.agent_ids[i])]
+
+
+def test_replace_episodes_are_reachable_at_the_preferred_speed(plaza_env: DiLongCrowdEnv) -> None:
+    rng = np.random.default_rng(11)
+    speed = plaza_env.config["robot"]["preferred_speed"]
+    for episode in (plaza_env.sample_episode(rng) for _ in range(40)):
+        dist = float(np.hypot(episode.goal[0] - episode.start[0], episode.goal[1] - episode.start[1]))
+        assert episode.time_limit * speed >= dist, episode
+    # a robot slower than every walker's need finds no fair episode, and the error says why
+    from dilong_env.episodes import sample_replace_episode
+
+    candidates = plaza_env._scene_assets(plaza_env.scene_ids[0]).episode_candidates
+    with pytest.raises(ValueError, match="reachable in its time limit"):
+        sample_replace_episode(candidates, "synthetic:plaza", rng, plaza_env.config["episode"],
+                               preferred_speed=1e-3)  # fmt: skip
+
+
+def test_an_episode_replays_identically_after_other_episodes() -> None:
+    from agents.planners import GoalPolicy
+
+    env = DiLongCrowdEnv(config={"forecast": {"cache": False}})
+    episodes = [env.sample_episode(np.random.default_rng(0)) for _ in range(1)]
+    episodes += [env.sample_episode(np.random.default_rng(k)) for k in (1, 2)]
+
+    def trajectory(episode) -> list[np.ndarray]:
+        obs, _ = env.reset(seed=0, options={"episode": episode})
+        policy = GoalPolicy()
+        policy.reset(env)
+        out, done = [], False
+        while not done:  # contacts with walls and walkers happen on the way: they must not leave state
+            obs, _, terminated, truncated, _ = env.step(policy.act(obs, env))
+            out.append(np.concatenate([obs["robot"], obs["obstacles"]]))
+            done = terminated or truncated
+        return out
+
+    first = trajectory(episodes[0])
+    for other in episodes[1:]:
+        trajectory(other)
+    again = trajectory(episodes[0])
+    assert len(first) == len(again)
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -122,7 +122,8 @@ def test_infer_shapes_rejects_inconsistent_spaces() -> None:
 
 
 def test_manifest_episodes_cycle_in_order() -> None:
-    config = TrainConfig(forecast="none", env_config=FAST_ENV)
+    # walkers cross the whole plaza: a 12 s limit leaves one reachable track, so allow longer ones
+    config = TrainConfig(forecast="none", env_config={**FAST_ENV, "episode": {"max_time": 60.0}})
     env_config = make_env_config(config, ["synthetic:plaza-5"])
     episodes = generate_eval_episodes(env_config, 3, seed=0)
     assert len({(e.start_time, e.replaced_agent) for e in episodes}) == 3
