@@ -222,13 +222,14 @@ def cmd_env_video(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- agents
 def cmd_agent_train(args: argparse.Namespace) -> int:
+    from agents.evaluation import resolve_manifest
     from agents.training import TrainConfig, train
 
     config = TrainConfig(
         algo=args.algo,
         forecast=args.forecast,
         scenes=args.scenes,
-        eval_episodes=str(args.eval_episodes) if args.eval_episodes else None,
+        eval_episodes=str(resolve_manifest(args.eval_episodes)) if args.eval_episodes else None,
         n_envs=args.n_envs,
         total_steps=args.steps,
         seed=args.seed,
@@ -426,7 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forecast", choices=["none", "cv", "cv-sampled", "oracle", "dilong"], default="cv")
     p.add_argument("--scenes", nargs="+", default=["synthetic:plaza"], help="training scene ids or globs")
     p.add_argument(
-        "--eval-episodes", type=Path, default=None, help="held-apart manifest (default: generated)"
+        "--eval-episodes",
+        default=None,
+        help="held-apart manifest: a path or a shipped name (sdd-test, plaza-5; default: generated)",
     )
     p.add_argument("--n-envs", type=int, default=1, help="SubprocVecEnv workers (1: DummyVecEnv)")
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
