@@ -409,7 +409,8 @@ class ForecastMPCPolicy(_BasePolicy):
         # the episode ends where a rollout reaches the goal: what lies beyond (a wall behind a goal
         # at a doorway, someone passing behind it) must not count against getting there
         at_goal = np.hypot(*(view.goal - robot).transpose(2, 0, 1)) < self.goal_radius  # (K, M)
-        alive = ~np.logical_or.accumulate(at_goal, axis=1)
+        alive = np.ones_like(at_goal)  # the step that reaches the goal still counts: contacts there do
+        alive[:, 1:] = ~np.logical_or.accumulate(at_goal, axis=1)[:, :-1]
         risk = np.zeros(len(cands))
         age = 0.0
         if len(view.positions):

@@ -5,8 +5,9 @@ are cut from the scenes (default: the raw SDD annotations present; ``--dataset i
 data root has inD, the paper's dataset for this figure), split by video. The baselines (cv,
 cv-sampled fitted on that horizon's training windows, linear) and a Di-Long trained with the
 ``cpu`` preset on that horizon's training windows are scored on its test windows. The processed
-Y-Net files fix t_f = 30 s, so they cannot serve here. The crop scales with the horizon
-(2 m per cell x t_f / 30 s) so the 32-cell grid keeps covering the walk. Windows overlap
+Y-Net files fix t_f = 30 s, so they cannot serve here. The crop grows with longer horizons
+(2 m per cell x max(t_f, 30 s) / 30 s) so the 32-cell grid keeps covering the walk. Each
+horizon is scored on its own test windows: longer ones keep only the longer tracks. Windows overlap
 (``--stride``, default 5 s) because long windows of the raw videos are few.
 
     python -m benchmarks.horizon [--data-root R] [--out DIR] [--epochs 15] [--quick]
@@ -23,7 +24,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from benchmarks.machine import machine_info, write_results
-from benchmarks.sweeps import SweepBudget, cap, score, train_point
+from benchmarks.sweeps import SweepBudget, cap, check_budget_args, score, train_point
 from dilong_env.tables import format_table
 from predictors.atomic import atomic_path
 
@@ -103,13 +104,14 @@ def markdown(payload: dict[str, Any]) -> str:
         cells = [f"{h} s", f"{first['train_windows']} / {first['test_windows']}"]
         for m in methods:
             r = by.get((h, m))
-            cells.append("-" if r is None else f"{r['ade']:.1f} / {r['fde']:.1f}")
+            cells.append("-" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}")
         rows.append(cells)
-    head = f"**ADE / FDE vs horizon** ({payload['data']}; best of {payload['samples']}, {unit})\n\n"
+    head = (f"**ADE / FDE vs horizon** ({payload['data']}; best of {payload['samples']}, {unit}, mean over "
+            f"{payload.get('seeds', 1)} sampling seeds)\n\n")  # fmt: skip
     return head + format_table(["horizon", "train / test windows", *methods], rows, markdown=True) + "\n"
 
 
-def plot(records: list[dict[str, Any]], path: Path) -> None:
+def plot(records: list[dict[str, Any]], path: Path, samples: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -125,7 +127,7 @@ def plot(records: list[dict[str, Any]], path: Path) -> None:
                         marker="o", capsize=3, label=method)  # fmt: skip
     for ax, metric in zip(axes, ("ADE", "FDE"), strict=True):
         ax.set_xlabel("prediction horizon t_f (s)")
-        ax.set_ylabel(f"{metric}, best of 20 ({unit})")
+        ax.set_ylabel(f"{metric}, best of {samples} ({unit})")
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
@@ -151,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if any(h < 1 for h in args.horizons) or args.stride < 1:
         parser.error("--horizons and --stride must be positive whole seconds")
+    check_budget_args(parser, args)
     data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
     if args.quick:
         dataset, horizons, budget = "synthetic", [10, 20], SweepBudget.quick()
@@ -177,11 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         "epochs": budget.epochs,
         "plots": [f"{NAME}.png"],
         "differs_from_paper": "the paper uses inD and its full 500-epoch training; here "
-        f"{dataset} with the cpu preset for {budget.epochs} epochs per horizon",
+        f"{dataset} with the cpu preset for {budget.epochs} epochs per horizon, each horizon scored on "
+        "its own windows (longer horizons keep only longer tracks), std over sampling seeds only",
         "records": records,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    plot(records, args.out / f"{NAME}.png")
+    plot(records, args.out / f"{NAME}.png", budget.samples)
     text = markdown(payload)
     path = write_results(args.out, NAME, payload, text)
     print(text)

@@ -42,7 +42,7 @@ def run(
     datasets: list[str], settings: list[str], seeds: int, data_root: str | None, dilong: dict[str, str]
 ) -> list[dict]:
     """One record per (dataset, setting, method): measured rows, then quoted rows."""
-    from predictors.evaluation import EvalConfig, evaluate
+    from predictors.evaluation import SETTINGS, EvalConfig, evaluate
     from predictors.registry import make_predictor
 
     records = []
@@ -55,7 +55,9 @@ def run(
                 except (FileNotFoundError, ValueError) as exc:
                     print(f"skipping {label}: {exc}")
                     continue
-                if predictor.obs_len == (5 if setting == "long" else 8):
+                want = SETTINGS[setting]
+                if (predictor.fps, predictor.obs_len, predictor.pred_len) == (want.fps, want.obs_len,
+                                                                             want.pred_len):  # fmt: skip
                     methods.append((label, "dilong", path))
             for label, name, checkpoint in methods:
                 cfg = EvalConfig(predictor=name, dataset=dataset, setting=setting, seeds=seeds,
@@ -135,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from predictors.dilong.serving import DEFAULT_CHECKPOINT
 
+    bad = [item for item in args.dilong or [] if "=" not in item]
+    if bad:
+        parser.error(f"--dilong expects NAME=PATH, got {bad[0]!r}")
     dilong = dict(item.split("=", 1) for item in args.dilong) if args.dilong else {}
     if args.dilong is None and DEFAULT_CHECKPOINT.is_file():
         dilong = {"Di-Long cpu (shipped)": str(DEFAULT_CHECKPOINT)}
@@ -155,8 +160,9 @@ def main(argv: list[str] | None = None) -> int:
         "data": data,
         "seeds": seeds,
         "plots": ["predictors_fde.png"],
-        "differs_from_paper": "Di-Long rows are the cpu preset trained on this machine (100 epochs of "
-        "32 x 32 agent-centred crops), not the paper's 500 epochs at 256 x 256 on a GPU",
+        "differs_from_paper": "Di-Long rows are checkpoints trained on this machine (each record names its "
+        "checkpoint; the shipped ones: the cpu preset, 32 x 32 agent-centred crops), not the paper's 500 "
+        "epochs at 256 x 256 on a GPU; the SDD test split holds the videos present in the shared data",
         "records": records,
     }
     args.out.mkdir(parents=True, exist_ok=True)

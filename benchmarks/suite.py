@@ -1,19 +1,19 @@
 """``dilong bench all``: every suite benchmark in turn, one progress display, then the README.
 
-Each benchmark runs through its own ``main`` with ``--out``, ``--data-root`` and ``--quick``; one
-that fails is reported (its error in ``suite.json``) and the others still run. With ``--readme``
-the Results section is re-rendered from the JSON afterwards.
+Each benchmark runs in its own process (``python -m benchmarks.<name>`` with ``--out``,
+``--data-root`` and ``--quick``), so peak-memory and cold-cache figures are its own; one that
+fails is reported (its exit status and the end of its output in ``suite.json``) and the others
+still run. With ``--readme`` the Results section is re-rendered from the JSON afterwards; a
+benchmark whose last run failed is marked there. ``--quick`` writes to ``<out>/quick`` so CI-sized
+runs never overwrite results.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import importlib
-import io
+import subprocess
 import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
@@ -47,22 +47,17 @@ def run_suite(
         if data_root:
             argv += ["--data-root", data_root]
         t0 = time.perf_counter()
-        log = io.StringIO()
-        status, error = "ok", None
-        try:
-            module = importlib.import_module(f"benchmarks.{name}")
-            with contextlib.redirect_stdout(log):
-                code = module.main(argv)
-            if code:
-                status, error = "failed", f"exit status {code}"
-        except SystemExit as exc:  # argparse errors: a usage problem, reported with its message
-            status, error = "failed", f"exit status {exc.code}"
-        except Exception as exc:  # one broken benchmark must not stop the rest
-            status, error = "failed", f"{type(exc).__name__}: {exc}"
-            log.write(traceback.format_exc())
+        done = subprocess.run(
+            [sys.executable, "-m", f"benchmarks.{name}", *argv], capture_output=True, text=True
+        )
         seconds = round(time.perf_counter() - t0, 1)
+        status = "ok" if done.returncode == 0 else "failed"
+        error = None
+        if done.returncode:
+            last = [line for line in done.stderr.splitlines() if line.strip()]
+            error = f"exit status {done.returncode}" + (f": {last[-1]}" if last else "")
         runs.append({"benchmark": name, "status": status, "seconds": seconds, "error": error,
-                     "output": log.getvalue()[-4000:]})  # fmt: skip
+                     "output": done.stdout[-4000:], "stderr": done.stderr[-4000:]})  # fmt: skip
         tqdm.write(f"{name:15s} {status:6s} {seconds:8.1f} s" + (f"  ({error})" if error else ""))
     record = {"quick": quick, "machine": machine_info(), "runs": runs}
     atomic_write_json(out / "suite.json", record)
@@ -77,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="results folder")
-    parser.add_argument("--quick", action="store_true", help="CI-sized budgets (not results)")
+    parser.add_argument("--quick", action="store_true", help="CI-sized budgets (not results), into OUT/quick")
     parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
     parser.add_argument("--only", nargs="+", default=None, choices=BENCHMARKS, help="a subset")
     parser.add_argument("--readme", type=Path, default=None, help="re-render this README's Results section")
@@ -85,13 +80,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    record = run_suite(args.out, args.quick, args.data_root, args.only, progress=not args.quiet)
+    out = args.out / "quick" if args.quick else args.out
+    record = run_suite(out, args.quick, args.data_root, args.only, progress=not args.quiet)
     failed = [r["benchmark"] for r in record["runs"] if r["status"] != "ok"]
     if args.readme is not None:
         from benchmarks import readme
 
-        readme.main(["--results", str(args.out), "--readme", str(args.readme)])
-    print(f"results in {args.out}" + (f"; FAILED: {', '.join(failed)} (see suite.json)" if failed else ""))
+        readme.main(["--results", str(out), "--readme", str(args.readme)])
+    print(
+        f"results in {out}" + (f"; FAILED: {', '.join(failed)} (see {out / 'suite.json'})" if failed else "")
+    )
     return 1 if failed else 0
 
 

@@ -15,8 +15,11 @@ from typing import Any
 import numpy as np
 
 from predictors.data.windows import Windows
-from predictors.metrics import evaluate_forecast
+from predictors.metrics import displacement_errors
 from predictors.protocol import Predictor
+
+#: Train-config fields a resumed sweep point may differ in (where it runs and for how long).
+_RESUMABLE_DIFFERENCES = ("out", "threads", "epochs")
 
 
 @dataclass
@@ -70,8 +73,34 @@ def train_point(
         **explicit,
     )
     config = resolve_config(config, explicit)
-    train(config, resume=(out / "last.pt").is_file(), progress=False)
+    resume = (out / "last.pt").is_file()
+    if resume:
+        _check_same_setup(out, config.to_dict())
+    train(config, resume=resume, progress=False)
     return out / "best.pt"
+
+
+def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
+    """Refuse to resume (or reuse) a sweep point trained with another setup than ``wanted``."""
+    import json
+
+    saved = json.loads((out / "config.json").read_text())["train_config"]
+    wanted = json.loads(json.dumps(wanted))  # tuples -> lists, as the saved JSON has them
+    differ = sorted(k for k in set(saved) | set(wanted)
+                    if k not in _RESUMABLE_DIFFERENCES and saved.get(k) != wanted.get(k))  # fmt: skip
+    if differ:
+        raise ValueError(
+            f"{out} holds a run trained with other {differ} (saved {[saved.get(k) for k in differ]}, "
+            f"asked {[wanted.get(k) for k in differ]}); pass another --runs folder or delete it"
+        )
+
+
+def check_budget_args(parser, args) -> None:
+    """``parser.error`` for a sweep's --epochs, --seeds or --threads below 1."""
+    for name in ("epochs", "seeds", "threads"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            parser.error(f"--{name} must be at least 1, got {value}")
 
 
 def cap(windows: Windows, limit: int | None) -> Windows:
@@ -89,18 +118,21 @@ def score(
     data_root: str | None,
     pixels: bool,
 ) -> dict[str, Any]:
-    """Best-of-K ADE/FDE (mean and std over seeds) in metres and, with ``pixels``, SDD pixels."""
+    """Best-of-K ADE/FDE in metres and, with ``pixels``, SDD pixels: mean and std over sampling seeds.
+
+    The std is that of the forecasts' sampling (one trained model per point), not of training.
+    """
     from predictors.evaluation import forecast_windows
 
     per_seed: dict[str, list[float]] = {"ade": [], "fde": [], "ade_m": [], "fde_m": []}
+    scale = 1.0 / windows.meters_per_pixel if pixels else np.ones(len(windows))
     for seed in range(budget.seeds):
         samples = forecast_windows(predictor, windows, budget.samples, seed, data_root=data_root)
-        metres = evaluate_forecast(samples, windows.fut)
-        scaled = metres
-        if pixels:
-            scaled = evaluate_forecast(samples, windows.fut, unit_scale=1.0 / windows.meters_per_pixel)
-        for key, source in (("ade", scaled), ("fde", scaled), ("ade_m", metres), ("fde_m", metres)):
-            per_seed[key].append(float(source[key.removesuffix("_m")]))
+        ade, fde = displacement_errors(samples, windows.fut)
+        per_seed["ade_m"].append(float(np.nanmean(ade)))
+        per_seed["fde_m"].append(float(np.nanmean(fde)))
+        per_seed["ade"].append(float(np.nanmean(ade * scale)))
+        per_seed["fde"].append(float(np.nanmean(fde * scale)))
     out: dict[str, Any] = {"unit": "px" if pixels else "m", "n_windows": len(windows)}
     for key, values in per_seed.items():
         out[key] = float(np.mean(values))

@@ -21,7 +21,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from benchmarks.machine import machine_info, write_results
-from benchmarks.sweeps import SweepBudget, cap, score, train_point
+from benchmarks.sweeps import SweepBudget, cap, check_budget_args, score, train_point
 from dilong_env.tables import format_table
 from predictors.atomic import atomic_path
 
@@ -87,12 +87,13 @@ def markdown(payload: dict[str, Any]) -> str:
     rows += [[r["method"], "-", cell(r, "ade"), cell(r, "fde")] for r in refs]
     head = (
         f"**Student ADE / FDE vs the teacher's observation t_p + t_a** ({payload['data']}; "
-        f"best of {payload['samples']}, {unit}, mean +- std over {payload['seeds']} seeds)\n\n"
+        f"best of {payload['samples']}, {unit}, mean +- std over {payload['seeds']} sampling seeds of one "
+        "trained model per row)\n\n"
     )
     return head + format_table(["teacher observes", "t_a", "ADE", "FDE"], rows, markdown=True) + "\n"
 
 
-def plot(records: list[dict[str, Any]], references: list[dict[str, Any]], path: Path) -> None:
+def plot(records: list[dict[str, Any]], references: list[dict[str, Any]], path: Path, samples: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -107,7 +108,7 @@ def plot(records: list[dict[str, Any]], references: list[dict[str, Any]], path: 
         for ref, style in zip(references, ("--", ":"), strict=False):
             ax.axhline(ref[metric], linestyle=style, color="grey", label=ref["method"])
         ax.set_xlabel("teacher observation t_p + t_a (s)")
-        ax.set_ylabel(f"{metric.upper()}, best of 20 ({unit})")
+        ax.set_ylabel(f"{metric.upper()}, best of {samples} ({unit})")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
@@ -130,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="embedded plaza, 2 anchors, tiny training")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    check_budget_args(parser, args)
     bad = [a for a in args.anchors if not 0 <= a < PRED_S]
     if bad:
         parser.error(f"--anchors must lie in [0, {PRED_S}) s (the teacher must predict something); got {bad}")
@@ -158,12 +160,12 @@ def main(argv: list[str] | None = None) -> int:
         "plots": [f"{NAME}.png"],
         "differs_from_paper": "the paper uses inD and 500 epochs; here "
         f"{dataset} with the cpu preset for {budget.epochs} epochs per anchor; t_p + t_a ends at "
-        f"{OBS_S + max(anchors)} s because t_a < t_f",
+        f"{OBS_S + max(anchors)} s because t_a < t_f; std over sampling seeds only",
         "records": records,
         "references": references,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    plot(records, references, args.out / f"{NAME}.png")
+    plot(records, references, args.out / f"{NAME}.png", budget.samples)
     text = markdown(payload)
     path = write_results(args.out, NAME, payload, text)
     print(text)

@@ -86,8 +86,9 @@ def sample_replace_episode(
     """The robot replaces a pedestrian drawn uniformly among long enough tracks.
 
     With ``preferred_speed`` (m/s), tracks whose time limit would not let the robot cover the
-    straight start-goal distance at that speed are left out (a jogger's 25 m in 14 s, or a track
-    cut by the recording's end): no planner could succeed there, so they measure nothing.
+    straight start-goal distance at that comfortable pace are left out (a jogger's 25 m in 14 s,
+    or a track cut by the recording's end): a planner could only make it by rushing past people
+    at top speed in a straight line, so such episodes measure little.
     """
     spans = replay.spans
     labels = np.asarray(replay.labels)
@@ -112,10 +113,9 @@ def sample_replace_episode(
     if not candidates:
         raise ValueError(
             f"scene {scene_id!r} has no pedestrian track of at least {episode_cfg['min_track_duration']} s "
-            f"and {episode_cfg['min_displacement']} m (reachable in its time limit) for the robot to "
-            "replace; lower "
-            "episode.min_track_duration "
-            "or episode.min_displacement, or use episode.protocol='random'"
+            f"and {episode_cfg['min_displacement']} m (reachable in its time limit at the preferred speed) "
+            "for the robot to replace; lower episode.min_track_duration or episode.min_displacement, "
+            "raise episode.time_limit_factor or episode.max_time, or use episode.protocol='random'"
         )
     k = int(rng.integers(len(candidates)))
     i = candidates[k]

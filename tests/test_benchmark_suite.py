@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import horizon, predictors, readme, suite
+from benchmarks import readme, suite
 from benchmarks.machine import machine_info
 
 MACHINE = {"cpu": "Test CPU", "cores": 2, "memory_gib": 24.0, "python": "3.12.0", "torch": "2.13.0",
@@ -55,7 +55,7 @@ def test_renderer_builds_the_section_from_json_alone(tmp_path: Path) -> None:
     assert "Data: fixture SDD windows. Differs from the paper: a fixture." in section
     assert "![predictors: predictors_fde.png](benchmarks/results/predictors_fde.png)" in section
     assert "missing.png" not in section  # a plot that is not there is not linked
-    assert "120.5 / 290.2" in section and "Quick" not in section
+    assert "120.50 / 290.25" in section and "Quick" not in section
     assert readme.main(["--results", str(results), "--readme", str(doc), "--check"]) == 0
     _fixture_results(results, quick=True)  # the JSON changed: the README is now stale
     assert readme.main(["--results", str(results), "--readme", str(doc), "--check"]) == 1
@@ -78,40 +78,45 @@ def test_renderer_names_what_is_wrong(tmp_path: Path) -> None:
         readme.load_payloads(results)
 
 
-def test_suite_reports_a_failing_benchmark_and_runs_the_rest(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    seen: list[list[str]] = []
-
-    def broken(argv: list[str]) -> int:
-        raise RuntimeError("disk on fire")
-
-    def fine(argv: list[str]) -> int:
-        seen.append(argv)
-        print("a figure line")
-        return 0
-
-    monkeypatch.setattr(predictors, "main", broken)
-    monkeypatch.setattr(horizon, "main", fine)
-    out = tmp_path / "res"
-    record = suite.run_suite(
-        out, quick=True, data_root="/data", only=["predictors", "horizon"], progress=False
-    )
-    status = {r["benchmark"]: (r["status"], r["error"]) for r in record["runs"]}
-    assert status == {"predictors": ("failed", "RuntimeError: disk on fire"), "horizon": ("ok", None)}
-    assert seen == [["--out", str(out), "--quiet", "--quick", "--data-root", "/data"]]
+def test_suite_reports_a_failing_benchmark_and_runs_the_rest(tmp_path: Path) -> None:
+    out, missing = tmp_path / "res", tmp_path / "no-such-root"
+    record = suite.run_suite(out, data_root=str(missing), only=["horizon", "teacher_length"], progress=False)
+    assert [r["benchmark"] for r in record["runs"]] == ["horizon", "teacher_length"]  # the second still ran
+    for r in record["runs"]:
+        assert r["status"] == "failed" and r["error"].startswith("exit status ")
+        assert "no-such-root" in r["error"], r["error"]  # the cause, from the benchmark's own stderr
     written = json.loads((out / "suite.json").read_text())
-    assert (
-        written["runs"][1]["output"] == "a figure line\n" and "disk on fire" in written["runs"][0]["output"]
-    )
-    assert written["machine"]["cores"] == machine_info()["cores"]
+    assert written["runs"] == record["runs"] and written["machine"]["cores"] == machine_info()["cores"]
+    assert not (out / "horizon.json").exists()
     with pytest.raises(ValueError, match="unknown benchmark"):
         suite.run_suite(out, only=["fastest"], progress=False)
 
 
-def test_bench_all_exits_nonzero_when_one_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_renderer_marks_a_benchmark_whose_last_run_failed(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    _fixture_results(results)
+    runs = [{"benchmark": "horizon", "status": "failed", "error": "exit status 1: disk full"},
+            {"benchmark": "predictors", "status": "ok", "error": None}]  # fmt: skip
+    (results / "suite.json").write_text(json.dumps({"runs": runs}))
+    section = readme.render(results, "benchmarks/results")
+    horizon_part = section.split("### Longer horizons")[1]
+    assert "last run failed (exit status 1: disk full)" in horizon_part
+    assert "last run failed" not in section.split("### Longer horizons")[0]
+
+
+def test_bench_all_exits_nonzero_when_one_fails(tmp_path: Path) -> None:
     from dilong_env.cli import main as cli
 
-    monkeypatch.setattr(horizon, "main", lambda argv: 3)
-    assert cli(["bench", "all", "--only", "horizon", "--out", str(tmp_path), "--quiet"]) == 1
-    assert json.loads((tmp_path / "suite.json").read_text())["runs"][0]["error"] == "exit status 3"
+    argv = [
+        "bench",
+        "all",
+        "--only",
+        "horizon",
+        "--out",
+        str(tmp_path),
+        "--quiet",
+        "--data-root",
+        str(tmp_path / "x"),
+    ]
+    assert cli(argv) == 1
+    assert json.loads((tmp_path / "suite.json").read_text())["runs"][0]["status"] == "failed"

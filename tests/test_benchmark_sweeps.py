@@ -50,8 +50,8 @@ def test_horizon_markdown_from_payload_alone() -> None:
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
             for line in horizon.markdown(payload).splitlines() if line.startswith("| ")}  # fmt: skip
     assert rows["horizon"] == ["train / test windows", "cv", "dilong"]
-    assert rows["10 s"] == ["10 / 4", "1.0 / 2.0", "0.5 / 1.2"]
-    assert rows["20 s"] == ["10 / 4", "3.0 / 6.0", "-"]  # no dilong row at 20 s
+    assert rows["10 s"] == ["10 / 4", "1.00 / 2.00", "0.50 / 1.25"]
+    assert rows["20 s"] == ["10 / 4", "3.00 / 6.00", "-"]  # no dilong row at 20 s
 
 
 def test_teacher_length_quick_sweeps_the_anchor(tmp_path: Path, cache_dir: Path) -> None:

@@ -271,7 +271,8 @@ def _load_split(config: TrainConfig, split: str) -> Windows:
 
 def _scene_maps(config: TrainConfig) -> SceneMaps:
     if config.dataset in ("sdd", "sdd-raw"):
-        return SceneMaps.from_data_root(config.data_root)
+        # a raw video without a mask trains unlabeled, as serving treats it; the processed splits need all
+        return SceneMaps.from_data_root(config.data_root, strict=config.dataset == "sdd")
     return SceneMaps.from_catalog(config.data_root)
 
 
