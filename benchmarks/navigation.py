@@ -443,7 +443,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--checkpoint", default=None, help="Di-Long checkpoint (default: the shipped one)")
     parser.add_argument("--mode", choices=["replay", "reactive"], default="replay")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--no-progress", "--quiet", dest="no_progress", action="store_true", help="no progress bar"
+    )
     args = parser.parse_args(argv)
     if args.max_episodes is not None and args.max_episodes < 1:
         parser.error("--max-episodes must be at least 1")

@@ -120,3 +120,15 @@ def test_bench_all_exits_nonzero_when_one_fails(tmp_path: Path) -> None:
     ]
     assert cli(argv) == 1
     assert json.loads((tmp_path / "suite.json").read_text())["runs"][0]["status"] == "failed"
+
+
+@pytest.mark.parametrize("name", suite.BENCHMARKS)
+def test_every_benchmark_takes_the_flags_the_suite_passes(name: str, capsys, tmp_path: Path) -> None:
+    import importlib
+
+    module = importlib.import_module(f"benchmarks.{name}")
+    argv = ["--out", str(tmp_path), "--quiet", "--quick", "--data-root", str(tmp_path), "--bogus"]
+    with pytest.raises(SystemExit):
+        module.main(argv)
+    err = capsys.readouterr().err
+    assert "unrecognized arguments: --bogus" in err and "--quiet" not in err.split("unrecognized")[1]
