@@ -41,15 +41,25 @@ BASELINES = ("cv", "cv-sampled", "linear")
 def run(
     datasets: list[str], settings: list[str], seeds: int, data_root: str | None, dilong: dict[str, str]
 ) -> list[dict]:
-    """One record per (dataset, setting, method): measured rows, then quoted rows."""
-    from predictors.evaluation import SETTINGS, EvalConfig, evaluate
+    """One record per (dataset, setting, method): measured rows, then quoted rows.
+
+    A dataset/setting without test windows under the data root is skipped with a printed note;
+    Di-Long checkpoints (trained on SDD) are scored on SDD only.
+    """
+    from predictors.data.errors import DataNotFoundError
+    from predictors.evaluation import SETTINGS, EvalConfig, evaluate, load_eval_windows
     from predictors.registry import make_predictor
 
     records = []
     for dataset in datasets:
         for setting in settings:
+            try:
+                load_eval_windows(EvalConfig(dataset=dataset, setting=setting, data_root=data_root))
+            except DataNotFoundError as exc:
+                print(f"skipping {dataset} {setting}-term: {exc}")
+                continue
             methods = [(m, m, None) for m in BASELINES]
-            for label, path in dilong.items():
+            for label, path in dilong.items() if dataset in ("sdd", "synthetic") else ():
                 try:
                     predictor = make_predictor("dilong", checkpoint=path)
                 except (FileNotFoundError, ValueError) as exc:
@@ -70,6 +80,17 @@ def run(
                     {"method": label, "quoted": True, "dataset": dataset, "setting": setting, **quoted}
                 )
     return records
+
+
+def _has_ind(data_root: str) -> bool:
+    """Whether the data root holds inD recordings (then their rows join SDD's)."""
+    from predictors.data import catalog
+    from predictors.data.errors import DataError
+
+    try:
+        return bool(catalog.list_scenes("ind", data_root))
+    except (DataError, FileNotFoundError):
+        return False
 
 
 def markdown(payload: dict) -> str:
@@ -149,10 +170,21 @@ def main(argv: list[str] | None = None) -> int:
     else:
         if not data_root:
             parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
-        datasets, settings, seeds = ["sdd"], args.settings, args.seeds
+        datasets, settings, seeds = (
+            ["sdd", *(["ind"] if _has_ind(data_root) else [])],
+            args.settings,
+            args.seeds,
+        )
     records = run(datasets, settings, seeds, data_root, dilong)
+    if not records:
+        print(
+            f"no test windows for {datasets} x {settings} under {data_root}: nothing to report",
+            file=sys.stderr,
+        )
+        return 2
     data = "the embedded plaza (synthetic:plaza-5 test windows)" if args.quick else (
-        "processed SDD test splits: Y-Net long-term windows and TrajNet short-term windows")  # fmt: skip
+        "processed SDD test splits: Y-Net long-term windows and TrajNet short-term windows"
+        + ("; inD test recordings 00-06" if "ind" in datasets else ""))  # fmt: skip
     payload = {
         "benchmark": NAME,
         "quick": args.quick,

@@ -41,3 +41,20 @@ def test_markdown_marks_quoted_rows() -> None:
     ]
     text = bench.markdown({"records": records})
     assert "*Di-Long (paper, quoted)*" in text and "1.00 +- 0.10" in text and "72.41 " in text
+
+
+def test_ind_in_the_data_root_is_picked_up_and_empty_results_are_an_error(tmp_path: Path, cache_dir: Path,
+                                                                           capsys) -> None:  # fmt: skip
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from ind_fixture import write_ind_fixture
+
+    write_ind_fixture(tmp_path / "root" / "ind", recordings=("00", "07"), seed=3)
+    assert bench._has_ind(str(tmp_path / "root")) and not bench._has_ind(str(tmp_path))
+    # the fixture's tracks are shorter than a window and there is no SDD: every cell is skipped, by name
+    code = bench.main(["--data-root", str(tmp_path / "root"), "--out", str(tmp_path / "out"), "--seeds", "1"])
+    captured = capsys.readouterr()
+    assert code == 2 and "nothing to report" in captured.err
+    assert "skipping sdd long-term" in captured.out and "skipping ind short-term" in captured.out
+    assert not (tmp_path / "out" / "predictors.json").exists()
