@@ -23,10 +23,9 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from benchmarks.machine import machine_info, write_results
+from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
 from benchmarks.sweeps import SweepBudget, cap, check_budget_args, score, train_point
 from dilong_env.tables import format_table
-from predictors.atomic import atomic_path
 
 NAME = "horizon"
 BASELINES = ("cv", "cv-sampled", "linear")
@@ -130,16 +129,12 @@ def plot(records: list[dict[str, Any]], path: Path, samples: int) -> None:
         ax.set_ylabel(f"{metric}, best of {samples} ({unit})")
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="results folder")
+    add_io_arguments(parser)
     parser.add_argument("--runs", type=Path, default=Path("runs/bench"), help="Di-Long checkpoints")
     parser.add_argument("--dataset", choices=sorted(DATASETS), default="sdd")
     parser.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 30, 40, 50, 60])

@@ -7,6 +7,7 @@ through `write_results`, so the README renderer can rebuild every table from the
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import resource
@@ -14,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from predictors.atomic import atomic_write_json, atomic_write_text
+from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
 
 
 def _cpu_model() -> str:
@@ -74,3 +75,21 @@ def write_results(out: Path, name: str, payload: dict[str, Any], markdown: str) 
     atomic_write_json(path, payload)
     atomic_write_text(out / f"{name}.md", markdown)
     return path
+
+
+def save_figure(fig: Any, path: Path) -> None:
+    """A matplotlib figure as a PNG (tight layout, 110 dpi), written atomically, then closed."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def add_io_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--data-root`` and ``--out`` every suite benchmark takes."""
+    parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
+    parser.add_argument(
+        "--out", type=Path, default=Path("benchmarks/results"), help="folder for JSON, Markdown and PNG"
+    )

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.machine import describe_machine, machine_info, write_results
+from benchmarks.machine import describe_machine, machine_info, save_figure, write_results
 from dilong_env.tables import format_table
 
 NAME = "navigation"
@@ -353,14 +353,8 @@ def markdown(payload: dict[str, Any]) -> str:
 
 
 def _save(fig: Any, path: Path) -> None:
-    import matplotlib.pyplot as plt
 
-    from predictors.atomic import atomic_path
-
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _err(values: list[float | None], cis: list[list[float] | None]) -> np.ndarray:

@@ -16,9 +16,8 @@ import os
 import sys
 from pathlib import Path
 
-from benchmarks.machine import machine_info, write_results
+from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
 from dilong_env.tables import format_table
-from predictors.atomic import atomic_path
 
 NAME = "predictors"
 #: Published rows (Das et al., SDD tables; pixels), quoted, not measured here.
@@ -132,18 +131,12 @@ def plot(records: list[dict], path: Path) -> None:
         ax.invert_yaxis()
         ax.set_xlabel(f"FDE, best of 20 ({rows[0]['unit']})")
         ax.set_title(f"{key[0]} {key[1]}-term (grey: quoted)")
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
-    parser.add_argument(
-        "--out", type=Path, default=Path("benchmarks/results"), help="folder for JSON, Markdown and PNG"
-    )
+    add_io_arguments(parser)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--settings", nargs="+", default=["long", "short"], choices=["long", "short"])
     parser.add_argument(
