@@ -16,7 +16,6 @@ horizon is scored on its own test windows: longer ones keep only the longer trac
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
-from benchmarks.sweeps import SweepBudget, cap, check_budget_args, score, train_point
+from benchmarks.sweeps import SweepBudget, cap, score, sweep_setup, train_point
 from dilong_env.tables import format_table
 
 NAME = "horizon"
@@ -148,16 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if any(h < 1 for h in args.horizons) or args.stride < 1:
         parser.error("--horizons and --stride must be positive whole seconds")
-    check_budget_args(parser, args)
-    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
-    if args.quick:
-        dataset, horizons, budget = "synthetic", [10, 20], SweepBudget.quick()
-    else:
-        if args.dataset != "synthetic" and not data_root:
-            parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
-        dataset, horizons = args.dataset, sorted(set(args.horizons))
-        budget = SweepBudget(epochs=args.epochs, seeds=args.seeds, threads=args.threads)
-    runs = args.runs / f"{NAME}-{'quick' if args.quick else dataset}"
+    dataset, horizons, budget, data_root, runs = sweep_setup(parser, args, NAME, args.horizons, [10, 20])
     records = run(dataset, horizons, budget, data_root, runs, args.stride, not args.no_dilong, not args.quiet)
     data = {
         "sdd": "raw SDD annotations present under the data root, split by video",

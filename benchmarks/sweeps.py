@@ -95,6 +95,26 @@ def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
         )
 
 
+def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[int]) -> tuple:
+    """(dataset, sorted points, budget, data_root, runs folder) of a sweep's command line.
+
+    ``--quick`` is the embedded plaza with ``quick_points`` and `SweepBudget.quick`; otherwise a
+    real dataset needs a data root (``--data-root`` or ``$DILONG_DATA_ROOT``).
+    """
+    import os
+
+    check_budget_args(parser, args)
+    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
+    if args.quick:
+        dataset, chosen, budget = "synthetic", list(quick_points), SweepBudget.quick()
+    else:
+        if args.dataset != "synthetic" and not data_root:
+            parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
+        dataset, chosen = args.dataset, sorted(set(points))
+        budget = SweepBudget(epochs=args.epochs, seeds=args.seeds, threads=args.threads)
+    return dataset, chosen, budget, data_root, args.runs / f"{name}-{'quick' if args.quick else dataset}"
+
+
 def check_budget_args(parser, args) -> None:
     """``parser.error`` for a sweep's --epochs, --seeds or --threads below 1."""
     for name in ("epochs", "seeds", "threads"):

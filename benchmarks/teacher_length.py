@@ -13,7 +13,6 @@ cv-sampled. The paper ran this on inD; ``--dataset synthetic`` (and ``--quick``)
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
-from benchmarks.sweeps import SweepBudget, cap, check_budget_args, score, train_point
+from benchmarks.sweeps import SweepBudget, cap, score, sweep_setup, train_point
 from dilong_env.tables import format_table
 
 NAME = "teacher_length"
@@ -126,19 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="embedded plaza, 2 anchors, tiny training")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    check_budget_args(parser, args)
     bad = [a for a in args.anchors if not 0 <= a < PRED_S]
     if bad:
         parser.error(f"--anchors must lie in [0, {PRED_S}) s (the teacher must predict something); got {bad}")
-    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
-    if args.quick:
-        dataset, anchors, budget = "synthetic", [0, 15], SweepBudget.quick()
-    else:
-        if args.dataset != "synthetic" and not data_root:
-            parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
-        dataset, anchors = args.dataset, sorted(set(args.anchors))
-        budget = SweepBudget(epochs=args.epochs, seeds=args.seeds, threads=args.threads)
-    runs = args.runs / f"{NAME}-{'quick' if args.quick else dataset}"
+    dataset, anchors, budget, data_root, runs = sweep_setup(parser, args, NAME, args.anchors, [0, 15])
     records, references = run(dataset, anchors, budget, data_root, runs, not args.quiet)
     data = {"sdd": "processed SDD long-term windows (Y-Net split)", "synthetic": "the embedded plaza"}[
         dataset
