@@ -22,8 +22,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
-from benchmarks.sweeps import SweepBudget, cap, score, sweep_setup, train_point
+from benchmarks.machine import add_io_arguments, publish, save_figure
+from benchmarks.sweeps import SweepBudget, cap, score, sweep_payload, sweep_setup, train_point
 from dilong_env.tables import format_table
 
 NAME = "horizon"
@@ -154,27 +154,20 @@ def main(argv: list[str] | None = None) -> int:
         "ind": "inD recordings, split by recording",
         "synthetic": "the embedded plaza",
     }[dataset]
-    payload = {
-        "benchmark": NAME,
-        "quick": args.quick,
-        "machine": machine_info(),
-        "data": f"{data}; {OBS_LEN} s observed at 1 fps, windows every {args.stride} s",
-        "dataset": dataset,
-        "samples": budget.samples,
-        "seeds": budget.seeds,
-        "epochs": budget.epochs,
-        "plots": [f"{NAME}.png"],
-        "differs_from_paper": "the paper uses inD and its full 500-epoch training; here "
+    payload = sweep_payload(
+        NAME,
+        args,
+        dataset,
+        budget,
+        data=f"{data}; {OBS_LEN} s observed at 1 fps, windows every {args.stride} s",
+        differs_from_paper="the paper uses inD and its full 500-epoch training; here "
         f"{dataset} with the cpu preset for {budget.epochs} epochs per horizon, each horizon scored on "
         "its own windows (longer horizons keep only longer tracks), std over sampling seeds only",
-        "records": records,
-    }
+        records=records,
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, args.out / f"{NAME}.png", budget.samples)
-    text = markdown(payload)
-    path = write_results(args.out, NAME, payload, text)
-    print(text)
-    print(f"wrote {path}, {NAME}.md and {NAME}.png")
+    publish(args.out, NAME, payload, markdown(payload))
     return 0
 
 

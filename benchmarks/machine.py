@@ -77,6 +77,14 @@ def write_results(out: Path, name: str, payload: dict[str, Any], markdown: str) 
     return path
 
 
+def publish(out: Path, name: str, payload: dict[str, Any], markdown: str) -> Path:
+    """`write_results`, then print the table and what was written (the lines a user quotes)."""
+    path = write_results(out, name, payload, markdown)
+    print(markdown)
+    print(f"wrote {', '.join([path.name, f'{name}.md', *payload.get('plots', [])])} into {out}")
+    return path
+
+
 def save_figure(fig: Any, path: Path) -> None:
     """A matplotlib figure as a PNG (tight layout, 110 dpi), written atomically, then closed."""
     import matplotlib.pyplot as plt

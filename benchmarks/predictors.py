@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
+from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
 from dilong_env.tables import format_table
 
 NAME = "predictors"
@@ -192,10 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, args.out / "predictors_fde.png")
-    text = markdown(payload)
-    path = write_results(args.out, NAME, payload, text)
-    print(text)
-    print(f"wrote {path}, predictors.md and predictors_fde.png")
+    publish(args.out, NAME, payload, markdown(payload))
     return 0
 
 

@@ -115,6 +115,15 @@ def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[i
     return dataset, chosen, budget, data_root, args.runs / f"{name}-{'quick' if args.quick else dataset}"
 
 
+def sweep_payload(name: str, args, dataset: str, budget: SweepBudget, **fields: Any) -> dict[str, Any]:
+    """The fields every sweep's JSON shares (benchmark, machine, budget, its one plot), plus ``fields``."""
+    from benchmarks.machine import machine_info
+
+    return {"benchmark": name, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
+            "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
+            "plots": [f"{name}.png"], **fields}  # fmt: skip
+
+
 def check_budget_args(parser, args) -> None:
     """``parser.error`` for a sweep's --epochs, --seeds or --threads below 1."""
     for name in ("epochs", "seeds", "threads"):

@@ -19,8 +19,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from benchmarks.machine import add_io_arguments, machine_info, save_figure, write_results
-from benchmarks.sweeps import SweepBudget, cap, score, sweep_setup, train_point
+from benchmarks.machine import add_io_arguments, publish, save_figure
+from benchmarks.sweeps import SweepBudget, cap, score, sweep_payload, sweep_setup, train_point
 from dilong_env.tables import format_table
 
 NAME = "teacher_length"
@@ -133,28 +133,21 @@ def main(argv: list[str] | None = None) -> int:
     data = {"sdd": "processed SDD long-term windows (Y-Net split)", "synthetic": "the embedded plaza"}[
         dataset
     ]
-    payload = {
-        "benchmark": NAME,
-        "quick": args.quick,
-        "machine": machine_info(),
-        "data": data,
-        "dataset": dataset,
-        "samples": budget.samples,
-        "seeds": budget.seeds,
-        "epochs": budget.epochs,
-        "plots": [f"{NAME}.png"],
-        "differs_from_paper": "the paper uses inD and 500 epochs; here "
+    payload = sweep_payload(
+        NAME,
+        args,
+        dataset,
+        budget,
+        data=data,
+        differs_from_paper="the paper uses inD and 500 epochs; here "
         f"{dataset} with the cpu preset for {budget.epochs} epochs per anchor; t_p + t_a ends at "
         f"{OBS_S + max(anchors)} s because t_a < t_f; std over sampling seeds only",
-        "records": records,
-        "references": references,
-    }
+        records=records,
+        references=references,
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, references, args.out / f"{NAME}.png", budget.samples)
-    text = markdown(payload)
-    path = write_results(args.out, NAME, payload, text)
-    print(text)
-    print(f"wrote {path}, {NAME}.md and {NAME}.png")
+    publish(args.out, NAME, payload, markdown(payload))
     return 0
 
 
