@@ -352,11 +352,6 @@ def markdown(payload: dict[str, Any]) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
-def _save(fig: Any, path: Path) -> None:
-
-    save_figure(fig, path)
-
-
 def _err(values: list[float | None], cis: list[list[float] | None]) -> np.ndarray:
     lo = [0.0 if v is None or c is None else v - c[0] for v, c in zip(values, cis, strict=True)]
     hi = [0.0 if v is None or c is None else c[1] - v for v, c in zip(values, cis, strict=True)]
@@ -386,7 +381,7 @@ def plot_rates(records: list[dict], path: Path) -> None:
         n = rows[0]["n_episodes"] if rows else 0
         ax.set_title(f"{manifest} ({n} episodes)")
         ax.legend(fontsize=8)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_deltas(deltas: list[dict], path: Path) -> None:
@@ -414,7 +409,7 @@ def plot_deltas(deltas: list[dict], path: Path) -> None:
         ax.set_xlabel("paired difference a - b (95 % CI)")
         ax.set_title(f"value of prediction, {manifest}")
         ax.legend(fontsize=8)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:

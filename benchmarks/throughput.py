@@ -34,9 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import dilong_latency, env_throughput, predictor_latency
-from benchmarks.machine import describe_machine, machine_info, peak_rss_mb, write_results
+from benchmarks.machine import describe_machine, machine_info, peak_rss_mb, save_figure, write_results
 from dilong_env.tables import format_table
-from predictors.atomic import atomic_path
 
 NAME = "throughput"
 SAMPLES = 20  # forecast samples per agent (the env's forecast.samples)
@@ -467,10 +466,7 @@ def plot(payload: dict, out: Path) -> list[str]:
         ax.annotate(f"target {case}", (0, value), fontsize=7, color="#bb4444", va="bottom")
     ax.set_ylabel("env steps/s")
     ax.set_title(f"env throughput, {payload.get('env', {}).get('scene', '')}")
-    fig.tight_layout()
-    with atomic_path(out / PLOTS[0], suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, out / PLOTS[0])
     written.append(PLOTS[0])
 
     rows = payload.get("latency", {}).get("rows", [])
@@ -490,10 +486,7 @@ def plot(payload: dict, out: Path) -> list[str]:
     ax.set_title(f"predictor latency (S = {SAMPLES}, {HORIZON_S} s horizon)")
     if rows:
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out / PLOTS[1], suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, out / PLOTS[1])
     written.append(PLOTS[1])
     return written
 
