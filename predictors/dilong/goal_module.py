@@ -59,6 +59,9 @@ class UNet(nn.Module):
             for c, s, d in zip(ups_in, skips, decoder, strict=True)
         )
         self.head = nn.Conv2d(decoder[-1], out_channels, kernel_size=1)
+        # channels-last (NHWC) runs the small convs of this net ~1.5x faster on a CPU (oneDNN's
+        # preferred layout), in training and inference alike; weights are stored that way too
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Logits (B, out_channels, H, W) of an input (B, in_channels, H, W)."""
@@ -68,6 +71,7 @@ class UNet(nn.Module):
                 f"UNet input side must be a multiple of {self.multiple} (2 ** {len(self.encoder)} "
                 f"pooling levels), got {h}x{w}; pad or choose the crop size accordingly"
             )
+        x = x.contiguous(memory_format=torch.channels_last)
         skips = []
         for stage in self.encoder:
             x = stage(x)

@@ -336,7 +336,7 @@ class DiLongNet(nn.Module):
         return total, {k: v.detach() for k, v in terms.items()}
 
     # ----------------------------------------------------------------- inference
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(self, batch: Batch, num_samples: int, generator: torch.Generator) -> torch.Tensor:
         """S sampled futures (B, S, K_f, 2) in cells from the student alone; randomness from ``generator``.
 

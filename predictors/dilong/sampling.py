@@ -16,6 +16,7 @@ CWS_SIGMA_FACTOR = 6.0
 CWS_RATIO = 2.0
 CWS_PAD = 5.0  # Y-Net pads the goal distance by 5 px of its resized map; here in cells
 CWS_THRESHOLD = 0.05  # Y-Net's rel_threshold when drawing the waypoint
+_FLOAT32_CDF_CELLS = 4096  # maps up to this many cells sum their CDF in float32 (see `_draw`)
 
 
 def cell_centres(
@@ -56,8 +57,11 @@ def _draw(probs: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tens
 
     Same distribution as ``torch.multinomial(probs, n, replacement=True)``, but one uniform per
     draw instead of one exponential per cell (the latter costs ~60 ms for 400 rows of 4096 cells).
+    The CDF is summed in the maps' float32 up to 4096 cells (a cell's mass is then off by at most
+    ~1e-4 of the total, far below what a draw resolves) and in float64 beyond, where the error of
+    a float32 running sum would grow with the paper's 256 x 256 maps; float64 costs ~3x here.
     """
-    cdf = probs.double().cumsum(-1)
+    cdf = (probs.double() if probs.shape[-1] > _FLOAT32_CDF_CELLS else probs).cumsum(-1)
     u = torch.rand(probs.shape[0], n, generator=generator, dtype=cdf.dtype, device=probs.device)
     # right=True skips zero-mass cells: the first index whose CDF exceeds u has mass
     idx = torch.searchsorted(cdf, u * cdf[:, -1:], right=True)
@@ -170,6 +174,24 @@ def waypoint_prior(
     across it: the orientation of Y-Net's default ``rot=True``. Unnormalised (the caller
     normalises the product with the waypoint map).
     """
+    return _prior_quadratic(goals, last_obs, grid, sigma_factor, ratio, pad, fraction).mul_(-0.5).flatten(-2)
+
+
+def _prior_quadratic(
+    goals: torch.Tensor,
+    last_obs: torch.Tensor,
+    grid: int,
+    sigma_factor: float,
+    ratio: float,
+    pad: float,
+    fraction: float,
+) -> torch.Tensor:
+    """The prior's squared Mahalanobis distance (B, S, G, G): ``-2 x`` its log, row-major cells.
+
+    In the rotated frame the distance is ``a^2 + c^2`` with ``a`` and ``c`` affine in the cell
+    centre ``(x_j, y_i)``; each is a column term plus a row term, so the full maps come from
+    outer sums of (B, S, G) vectors: two full-size passes per coordinate instead of five.
+    """
     d = last_obs[:, None, :] - goals  # (B, S, 2)
     mean = goals + fraction * d
     length = d.norm(dim=-1, keepdim=True)
@@ -177,15 +199,15 @@ def waypoint_prior(
     across = torch.stack([-along[..., 1], along[..., 0]], dim=-1)
     n = length + pad
     s_along, s_across = n / (sigma_factor * ratio), n / sigma_factor  # (B, S, 1)
-    centres = cell_centres(grid, goals.device, goals.dtype)
-    # coordinates along / across the goal direction, offset so the mean sits at (0, 0)
-    ux, uy = along[..., :1] / s_along, along[..., 1:] / s_along  # (B, S, 1)
-    vx, vy = across[..., :1] / s_across, across[..., 1:] / s_across
-    mx, my = mean[..., :1], mean[..., 1:]
-    cx, cy = centres[:, 0], centres[:, 1]  # (P,)
-    a = cx * ux + cy * uy - (mx * ux + my * uy)
-    c = cx * vx + cy * vy - (mx * vx + my * vy)
-    return -0.5 * (a * a + c * c)
+    c = torch.arange(grid, device=goals.device, dtype=goals.dtype) + 0.5  # cell centres along an axis
+    dx, dy = c - mean[..., :1], c - mean[..., 1:]  # (B, S, G): column and row offsets from the mean
+    total = None
+    for axis, sd in ((along, s_along), (across, s_across)):
+        col = dx * (axis[..., :1] / sd)  # (B, S, G), varies with the column j
+        row = dy * (axis[..., 1:] / sd)  # varies with the row i
+        u = (row[..., :, None] + col[..., None, :]).square_()  # (B, S, G, G)
+        total = u if total is None else total.add_(u)
+    return total
 
 
 def sample_waypoints(
@@ -218,11 +240,14 @@ def sample_waypoints(
             f"got {tuple(goals.shape)}, {tuple(last_obs.shape)}"
         )
     s = goals.shape[1]
-    log_map = torch.nn.functional.logsigmoid(logits.flatten(1) / temperature)[:, None]  # (B, 1, P)
-    log_p = log_map + waypoint_prior(goals, last_obs, grid, sigma_factor, ratio, pad, fraction)
-    probs = torch.exp(log_p - log_p.amax(dim=-1, keepdim=True)).reshape(b * s, -1)
+    log_map = torch.nn.functional.logsigmoid(logits / temperature)[:, None]  # (B, 1, G, G)
+    quad = _prior_quadratic(goals, last_obs, grid, sigma_factor, ratio, pad, fraction)
+    log_p = torch.add(log_map, quad, alpha=-0.5).reshape(b * s, -1)  # log(map x prior)
+    probs = log_p.sub_(log_p.amax(dim=-1, keepdim=True)).exp_()  # row maximum exactly 1
     centres = cell_centres(grid, logits.device, probs.dtype)
     if expectation:
         return ((probs / probs.sum(-1, keepdim=True)) @ centres).reshape(b, s, 2)
-    idx = _draw(_threshold(probs, rel_threshold), 1, generator).squeeze(1)
+    if rel_threshold > 0:  # `_threshold` with a row maximum of 1, in place
+        probs.mul_(probs >= rel_threshold)
+    idx = _draw(probs, 1, generator).squeeze(1)
     return centres[idx].reshape(b, s, 2)

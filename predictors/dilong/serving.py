@@ -129,7 +129,7 @@ class DiLongPredictor:
         return nb, mask
 
     # ----------------------------------------------------------------- protocol
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(
         self, request: PredictionRequest, num_samples: int, generator: np.random.Generator
     ) -> Forecast:
