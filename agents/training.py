@@ -45,6 +45,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper, VecMonitor
 
 from agents.features import CrowdFeaturesExtractor
+from agents.planners import POLICIES
 from dilong_env import ENV_ID
 from dilong_env.config import DEFAULT_CONFIG, merge_config, validate_config
 from dilong_env.episodes import Episode, read_manifest, write_manifest
@@ -94,6 +95,13 @@ class TrainConfig:
     agent_dim: int = 64  # per-agent encoder width
     forecast_dim: int = 32  # forecast-trajectory MLP width
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
+    log_std_init: float = 0.0  # initial log std of the Gaussian policy (in [-1, 1] action units)
+    # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
+    # env steps per round (extra to total_steps), DAgger rounds after plain cloning, fit epochs
+    bc_teacher: str | None = None
+    bc_steps: int = 10_000
+    bc_rounds: int = 0
+    bc_epochs: int = 60
     learning_rate: float = 3e-4
     gamma: float = 0.99
     n_steps: int = 512  # PPO: rollout length per env
@@ -120,7 +128,12 @@ class TrainConfig:
             raise ValueError("scenes must name at least one scene id or glob")
         if self.start_method not in ("forkserver", "spawn"):
             raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {self.start_method!r}")
-        for name in ("n_envs", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs"):
+        if self.bc_teacher is not None and self.bc_teacher not in POLICIES:
+            raise ValueError(f"bc_teacher must be None or one of {sorted(POLICIES)}, got {self.bc_teacher!r}")
+        counts = ("n_envs", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs")
+        if self.bc_rounds < 0:
+            raise ValueError(f"bc_rounds must be at least 0, got {self.bc_rounds}")
+        for name in (*counts, "bc_steps", "bc_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.torch_threads is not None and self.torch_threads < 1:
@@ -326,6 +339,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "forecast_dim": config.forecast_dim,
         },
         "net_arch": list(config.net_arch),
+        "log_std_init": config.log_std_init,
     }
     common = {
         "learning_rate": config.learning_rate,
@@ -414,6 +428,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         eval_env.seed(config.eval_seed)
         model = build_model(config, env)
         model.set_logger(configure(str(out / "logs"), formats))
+        cloning = _clone(config, env_config, model, progress) if config.bc_teacher else None
         callbacks: list[BaseCallback] = []
         evaluator = None
         if config.eval_freq > 0:
@@ -461,9 +476,32 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
             "device": str(model.device),
             "torch_threads": torch_threads,
             "tensorboard": tensorboard,
+            "behaviour_cloning": cloning,
         },
     )
     return out
+
+
+def _clone(config: TrainConfig, env_config: dict[str, Any], model: BaseAlgorithm, progress: bool) -> dict:
+    """Imitation of ``config.bc_teacher`` on the training scenes; its stats for train_stats."""
+    from agents.pretrain import imitate
+
+    start = time.perf_counter()
+    env = gym.make(ENV_NAME, config=env_config)
+    try:
+        demos, rounds = imitate(
+            model, env, config.bc_teacher, config.bc_steps, config.bc_rounds, config.bc_epochs,
+            config.batch_size, seed=config.seed + 1, progress=progress,
+        )  # fmt: skip
+    finally:
+        env.close()
+    return {
+        "teacher": config.bc_teacher,
+        "env_steps": len(demos),
+        "episodes": demos.episodes,
+        "rounds": rounds,
+        "seconds": time.perf_counter() - start,
+    }
 
 
 def _versions() -> dict[str, str]:

@@ -1,8 +1,9 @@
 """Navigation: agents x forecasts on fixed episode manifests, and what a forecast is worth.
 
 Rows are (agent, forecast) pairs run on the same episodes of each manifest (the shipped
-``sdd-test``, SDD TrajNet test videos held apart from training, and ``plaza-5``, the embedded
-scene's held-apart seed): goal and social-force (no forecasts), forecast-MPC with none / cv /
+``sdd-test``, every admissible replaced pedestrian of the SDD TrajNet test videos held apart
+from training, ``sdd-test-random``, random start/goal pairs on those videos, and ``plaza-5``, the
+embedded scene's held-apart seed): goal and social-force (no forecasts), forecast-MPC with none / cv /
 oracle / dilong, and every trained SB3 policy given with ``--policy LABEL=PATH.zip`` (its
 forecast and observation layout come from the model's saved run config). Per row: success,
 collision and timeout rates, time to goal and path length (over successes), personal-space
@@ -15,7 +16,7 @@ paired bootstrap 95 % interval (episodes resampled, both rows together).
 
 Forecast-MPC with forecast "none" sees the kinematics observation only: the planner then
 extrapolates every agent at its observed velocity, so that row is the "no prediction beyond
-constant velocity now" reference. Without a data root ``sdd-test`` is skipped with a note.
+constant velocity now" reference. Without a data root the SDD manifests are skipped with a note.
 
 Writes ``navigation.json``, ``navigation.md``, ``navigation_rates.png`` and
 ``navigation_deltas.png`` into ``--out``. ``--quick``: plaza-5 only, 4 episodes, goal and
@@ -42,7 +43,7 @@ from benchmarks.machine import describe_machine, machine_info, save_figure, writ
 from dilong_env.tables import format_table
 
 NAME = "navigation"
-DEFAULT_MANIFESTS = ("sdd-test", "plaza-5")
+DEFAULT_MANIFESTS = ("sdd-test", "sdd-test-random", "plaza-5")
 #: Planner rows of a full run, in table order.
 PLANNER_ROWS = (
     ("goal", "none"),
@@ -419,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-root", default=None, help="data root (default: $DILONG_DATA_ROOT)")
     parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
     parser.add_argument("--manifests", nargs="+", default=list(DEFAULT_MANIFESTS),
-                        help="shipped manifest names or paths (default: sdd-test plaza-5)")  # fmt: skip
+                        help=f"shipped names or paths (default: {' '.join(DEFAULT_MANIFESTS)})")  # fmt: skip
     parser.add_argument("--max-episodes", type=int, default=None, help="at most N episodes per manifest")
     parser.add_argument("--rows", nargs="+", default=None, choices=[row_label(a, f) for a, f in PLANNER_ROWS],
                         help="planner rows to run (default: all; --quick: 3 of them)")  # fmt: skip

@@ -225,18 +225,23 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
     from agents.evaluation import resolve_manifest
     from agents.training import TrainConfig, train
 
-    config = TrainConfig(
-        algo=args.algo,
-        forecast=args.forecast,
-        scenes=args.scenes,
-        eval_episodes=str(resolve_manifest(args.eval_episodes)) if args.eval_episodes else None,
-        n_envs=args.n_envs,
-        total_steps=args.steps,
-        seed=args.seed,
-        out=str(args.out) if args.out else None,
-        data_root=args.data_root,
-        env_config=_json_arg(args.env_config, "--env-config"),
-    )
+    fields = {
+        "algo": args.algo,
+        "forecast": args.forecast,
+        "scenes": args.scenes,
+        "eval_episodes": str(resolve_manifest(args.eval_episodes)) if args.eval_episodes else None,
+        "n_envs": args.n_envs,
+        "total_steps": args.steps,
+        "seed": args.seed,
+        "out": str(args.out) if args.out else None,
+        "data_root": args.data_root,
+        "env_config": _json_arg(args.env_config, "--env-config"),
+    }
+    overrides = _json_arg(args.overrides, "--overrides")
+    clash = sorted(set(overrides) & set(fields))
+    if clash:
+        raise ValueError(f"--overrides may not set {clash}: use their own flags")
+    config = TrainConfig.from_dict({**fields, **overrides})
     out = train(config, progress=not args.quiet)
     print(f"model, logs and stats in {out}")
     return 0
@@ -438,6 +443,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=None, help="run folder (default: runs/<algo>-<forecast>-seed<S>)"
     )
     p.add_argument("--env-config", default=None, help="env config overrides as JSON")
+    p.add_argument(
+        "--overrides",
+        default=None,
+        help='TrainConfig fields as JSON (see agents.training), e.g. {"learning_rate": 1e-4}',
+    )
     _add_data_root(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_agent_train)

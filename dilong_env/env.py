@@ -9,6 +9,7 @@ it is drawn (`rendering`). Configuration follows highway-env: `default_config()`
 from __future__ import annotations
 
 import copy
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ import numpy as np
 from dilong_env.actions import make_action_type
 from dilong_env.config import DEFAULT_CONFIG, ConfigError, merge_config, validate_config
 from dilong_env.episode_stats import EpisodeStats
-from dilong_env.episodes import Episode, sample_random_episode, sample_replace_episode
+from dilong_env.episodes import Episode, replace_episodes, sample_random_episode
 from dilong_env.forecasting import ForecastProvider, ForecastSet, fill_invalid, predictor_identity
 from dilong_env.observations import ObservationInputs, make_observation_type
 from dilong_env.range_scan import RangeScanner
@@ -74,6 +75,7 @@ class DiLongCrowdEnv(gym.Env):
             )
         self.render_mode = render_mode
         self._assets: dict[str, SceneAssets] = {}
+        self._replace_pool: dict[tuple, list[Episode]] = {}  # (scene, episode config, speed) -> episodes
         self._apply_config(merge_config(self.default_config(), config))
         self._episode: Episode | None = None
         #: Set to a dict to accumulate seconds per step phase (benchmarks/env_throughput.py does).
@@ -114,6 +116,7 @@ class DiLongCrowdEnv(gym.Env):
         self.observation_space = self.observation_type.space
         if old is not None and _assets_key(old) != _assets_key(config):
             self._assets = {}
+            self._replace_pool = {}
 
     # ----------------------------------------------------------------- scene assets
     def _scene_assets(self, scene_id: str) -> SceneAssets:
@@ -185,6 +188,20 @@ class DiLongCrowdEnv(gym.Env):
         return assets
 
     # ----------------------------------------------------------------- episodes
+    def replace_episodes(self, scene_id: str) -> list[Episode]:
+        """Every replace-protocol episode of a scene (one per eligible pedestrian track), cached."""
+        assets = self._scene_assets(scene_id)
+        if assets.episode_candidates is None:
+            assets.episode_candidates = _ReplayWithFreeStartGoal(assets)
+        speed = self.config["robot"]["preferred_speed"]
+        key = (scene_id, json.dumps(self.config["episode"], sort_keys=True), speed)
+        if key not in self._replace_pool:
+            self._replace_pool = {k: v for k, v in self._replace_pool.items() if k[0] != scene_id}
+            self._replace_pool[key] = replace_episodes(
+                assets.episode_candidates, scene_id, self.config["episode"], preferred_speed=speed
+            )
+        return self._replace_pool[key]
+
     def sample_episode(self, rng: np.random.Generator | None = None, scene_id: str | None = None) -> Episode:
         """Draw an episode with the configured protocol (the env's RNG unless ``rng`` is given)."""
         rng = rng if rng is not None else self.np_random
@@ -192,12 +209,8 @@ class DiLongCrowdEnv(gym.Env):
         assets = self._scene_assets(scene_id)
         ep_cfg = self.config["episode"]
         if ep_cfg["protocol"] == "replace":
-            if assets.episode_candidates is None:
-                assets.episode_candidates = _ReplayWithFreeStartGoal(assets)
-            return sample_replace_episode(
-                assets.episode_candidates, scene_id, rng, ep_cfg,
-                preferred_speed=self.config["robot"]["preferred_speed"],
-            )  # fmt: skip
+            episodes = self.replace_episodes(scene_id)
+            return episodes[int(rng.integers(len(episodes)))]
         return sample_random_episode(
             scene_id,
             assets.free_space,

@@ -75,15 +75,14 @@ class Episode:
             raise ValueError(f"{where}: {exc}") from None
 
 
-def sample_replace_episode(
+def replace_episodes(
     replay,
     scene_id: str,
-    rng: np.random.Generator,
     episode_cfg: dict,
     seed: int | None = None,
     preferred_speed: float | None = None,
-) -> Episode:
-    """The robot replaces a pedestrian drawn uniformly among long enough tracks.
+) -> list[Episode]:
+    """Every episode of the replace protocol in a scene: one per long enough pedestrian track.
 
     With ``preferred_speed`` (m/s), tracks whose time limit would not let the robot cover the
     straight start-goal distance at that comfortable pace are left out (a jogger's 25 m in 14 s,
@@ -92,8 +91,7 @@ def sample_replace_episode(
     """
     spans = replay.spans
     labels = np.asarray(replay.labels)
-    candidates = []
-    starts, goals, limits = [], [], []
+    episodes = []
     for i in np.flatnonzero(labels == PEDESTRIAN):
         t0, t1 = float(spans[i, 0]), float(spans[i, 1])
         if t1 - t0 < episode_cfg["min_track_duration"]:
@@ -106,29 +104,39 @@ def sample_replace_episode(
         limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0), replay.t_end - t0)
         if preferred_speed is not None and limit * preferred_speed < dist:
             continue
-        candidates.append(i)
-        starts.append(pos[0, 0])
-        goals.append(pos[0, 1])
-        limits.append(limit)
-    if not candidates:
+        episodes.append(
+            Episode(
+                scene=scene_id,
+                start_time=t0,
+                start=(float(pos[0, 0, 0]), float(pos[0, 0, 1])),
+                goal=(float(pos[0, 1, 0]), float(pos[0, 1, 1])),
+                time_limit=float(limit),
+                replaced_agent=int(replay.agent_ids[i]),
+                seed=seed,
+                protocol="replace",
+            )
+        )
+    if not episodes:
         raise ValueError(
             f"scene {scene_id!r} has no pedestrian track of at least {episode_cfg['min_track_duration']} s "
             f"and {episode_cfg['min_displacement']} m (reachable in its time limit at the preferred speed) "
             "for the robot to replace; lower episode.min_track_duration or episode.min_displacement, "
             "raise episode.time_limit_factor or episode.max_time, or use episode.protocol='random'"
         )
-    k = int(rng.integers(len(candidates)))
-    i = candidates[k]
-    return Episode(
-        scene=scene_id,
-        start_time=float(spans[i, 0]),
-        start=(float(starts[k][0]), float(starts[k][1])),
-        goal=(float(goals[k][0]), float(goals[k][1])),
-        time_limit=float(limits[k]),
-        replaced_agent=int(replay.agent_ids[i]),
-        seed=seed,
-        protocol="replace",
-    )
+    return episodes
+
+
+def sample_replace_episode(
+    replay,
+    scene_id: str,
+    rng: np.random.Generator,
+    episode_cfg: dict,
+    seed: int | None = None,
+    preferred_speed: float | None = None,
+) -> Episode:
+    """The robot replaces a pedestrian drawn uniformly among the `replace_episodes` of the scene."""
+    episodes = replace_episodes(replay, scene_id, episode_cfg, seed, preferred_speed)
+    return episodes[int(rng.integers(len(episodes)))]
 
 
 def sample_random_episode(

@@ -247,9 +247,14 @@ def test_reset_config_override_and_unicycle() -> None:
 def test_shipped_manifests_load_and_replay(data_root: Path) -> None:
     from dilong_env.manifests import MANIFESTS, manifest_path
 
-    for name in MANIFESTS:
+    for name, (scenes, per_scene, protocol) in MANIFESTS.items():
         episodes = read_manifest(manifest_path(name))
-        assert len(episodes) >= 20 and all(e.protocol == "replace" for e in episodes)
+        assert {e.scene for e in episodes} == set(scenes)
+        assert all(e.protocol == protocol for e in episodes) and len(episodes) <= per_scene * len(scenes)
+        # distinct episodes: a replayed episode is deterministic, a repeat adds nothing
+        keys = {(e.scene, e.replaced_agent, e.start_time, e.start, e.goal) for e in episodes}
+        assert len(keys) == len(episodes), name
+    assert len(read_manifest(manifest_path("sdd-test-random"))) == 60
     cfg = {"scene": "sdd:hyang/video8", "data_root": str(data_root), "predictor": "none"}
     env = DiLongCrowdEnv(config={**cfg, "observation": {"type": "kinematics"}})
     sdd = [e for e in read_manifest(manifest_path("sdd-test")) if e.scene == "sdd:hyang/video8"]
