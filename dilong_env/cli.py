@@ -182,7 +182,11 @@ def cmd_env_episodes(args: argparse.Namespace) -> int:
     env = DiLongCrowdEnv(config=_env_config(args, predictor="none", observation={"type": "kinematics"}))
     env.reset(seed=args.seed)
     rng = np.random.default_rng(args.seed)
-    episodes = [dataclasses.replace(env.sample_episode(rng), seed=args.seed) for _ in range(args.n)]
+    episodes = [dataclasses.replace(e, seed=args.seed) for e in env.draw_episodes(args.n, rng)]
+    if len(episodes) < args.n:
+        print(
+            f"note: {args.scene} admits only {len(episodes)} distinct replace episodes; writing all of them"
+        )
     write_manifest(args.out, episodes, meta={"scene": args.scene, "seed": args.seed, "n": args.n,
                                              "protocol": env.config["episode"]["protocol"]})  # fmt: skip
     rows = [

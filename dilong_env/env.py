@@ -202,6 +202,21 @@ class DiLongCrowdEnv(gym.Env):
             )
         return self._replace_pool[key]
 
+    def draw_episodes(self, n: int, rng: np.random.Generator, scene_id: str | None = None) -> list[Episode]:
+        """``n`` distinct episodes of one scene (or all of the env's), for a manifest.
+
+        Replace protocol: drawn without replacement from every admissible track (fewer than ``n``
+        when the scenes hold fewer); a replay is deterministic, so a repeated episode would only
+        narrow the bootstrap intervals. Random protocol: ``n`` independent draws.
+        """
+        if n < 1:
+            raise ValueError(f"the number of episodes must be at least 1, got {n}")
+        scenes = [scene_id] if scene_id else self.scene_ids
+        if self.config["episode"]["protocol"] != "replace":
+            return [self.sample_episode(rng, scenes[int(rng.integers(len(scenes)))]) for _ in range(n)]
+        pool = [e for s in scenes for e in self.replace_episodes(s)]
+        return [pool[i] for i in rng.permutation(len(pool))[:n]]
+
     def sample_episode(self, rng: np.random.Generator | None = None, scene_id: str | None = None) -> Episode:
         """Draw an episode with the configured protocol (the env's RNG unless ``rng`` is given)."""
         rng = rng if rng is not None else self.np_random

@@ -325,3 +325,16 @@ def test_an_episode_replays_identically_after_other_episodes() -> None:
     assert len(first) == len(again)
     for a, b in zip(first, again, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_draw_episodes_never_repeats_a_replace_episode(plaza_env: DiLongCrowdEnv) -> None:
+    scene = plaza_env.scene_ids[0]
+    pool = plaza_env.replace_episodes(scene)
+    drawn = plaza_env.draw_episodes(len(pool) + 5, np.random.default_rng(0), scene)
+    assert len(drawn) == len(pool)  # all of them, each once, when more are asked for
+    assert sorted(e.replaced_agent for e in drawn) == sorted(e.replaced_agent for e in pool)
+    few = plaza_env.draw_episodes(3, np.random.default_rng(0), scene)
+    assert few == plaza_env.draw_episodes(3, np.random.default_rng(0), scene)  # seeded
+    assert len({e.replaced_agent for e in few}) == 3
+    with pytest.raises(ValueError, match="at least 1"):
+        plaza_env.draw_episodes(0, np.random.default_rng(0))

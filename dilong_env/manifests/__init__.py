@@ -55,13 +55,9 @@ def generate(name: str, data_root: str | None = None, seed: int = 0) -> Path:
                                      "episode": {"protocol": protocol}})  # fmt: skip
         env.reset(seed=seed)
         rng = np.random.default_rng([seed, k])
-        if protocol == "replace":
-            pool = env.replace_episodes(scene)
-            chosen = [pool[i] for i in rng.permutation(len(pool))[:per_scene]]
-            if len(chosen) < per_scene:
-                print(f"{scene}: only {len(pool)} eligible pedestrian tracks, taking all", file=sys.stderr)
-        else:
-            chosen = [env.sample_episode(rng, scene) for _ in range(per_scene)]
+        chosen = env.draw_episodes(per_scene, rng, scene)
+        if len(chosen) < per_scene:
+            print(f"{scene}: only {len(chosen)} admissible pedestrian tracks, taking all", file=sys.stderr)
         episodes += [dataclasses.replace(e, seed=seed) for e in chosen]
     meta = {"name": name, "scenes": scenes, "seed": seed, "protocol": protocol}
     return write_manifest(manifest_path(name), episodes, meta=meta)
