@@ -160,10 +160,25 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
         if unknown:
-            raise ValueError(f"unknown TrainConfig keys {unknown}; known: {sorted(known)}")
+            raise ValueError(f"unknown TrainConfig keys {unknown}; known: {sorted(fields)}")
+        for name, value in data.items():
+            default = fields[name].default
+            if value is None or default is dataclasses.MISSING or default is None:
+                continue
+            # a JSON override of the wrong type must fail here, by name, not deep inside SB3
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            expected = type(default)
+            ok = {
+                bool: isinstance(value, bool),
+                int: number and isinstance(value, int),
+                float: number,
+                str: isinstance(value, str),
+            }.get(expected, True)
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} must be of type {expected.__name__}, got {value!r}")
         return cls(**data)
 
 

@@ -62,3 +62,15 @@ def test_env_episodes_and_video(tmp_path: Path, capsys) -> None:
     cap.release()
     assert cv2.imread(str(png)) is not None
     assert "wrote" in capsys.readouterr().out
+
+
+def test_agent_train_overrides_are_checked(tmp_path: Path, capsys) -> None:
+    out = str(tmp_path / "run")
+    assert (
+        main(["agent", "train", "--steps", "64", "--out", out, "--overrides", '{"bogus": 1}', "--quiet"]) == 2
+    )
+    assert "unknown TrainConfig keys ['bogus']" in capsys.readouterr().err
+    assert main(["agent", "train", "--out", out, "--overrides", '{"seed": 3}', "--quiet"]) == 2
+    assert "may not set ['seed']: use their own flags" in capsys.readouterr().err
+    assert main(["agent", "train", "--out", out, "--overrides", "[1", "--quiet"]) == 2
+    assert "--overrides must be a JSON object" in capsys.readouterr().err
