@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from agents.features import CrowdFeaturesExtractor, infer_crowd_shapes
@@ -225,6 +226,7 @@ def test_saved_model_reloads_with_identical_actions(algo: str, tmp_path) -> None
     env_config = make_env_config(config, ["synthetic:plaza"])
     venv = make_vec_env(env_config, 1)
     model = build_model(config, venv)
+    model.set_logger(configure(str(tmp_path / "logs"), ["csv"]))  # SB3's default logs into /tmp/SB3-*
     model.learn(48)
     obs = [venv.reset()]
     for _ in range(5):
