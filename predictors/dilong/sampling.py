@@ -247,7 +247,5 @@ def sample_waypoints(
     centres = cell_centres(grid, logits.device, probs.dtype)
     if expectation:
         return ((probs / probs.sum(-1, keepdim=True)) @ centres).reshape(b, s, 2)
-    if rel_threshold > 0:  # `_threshold` with a row maximum of 1, in place
-        probs.mul_(probs >= rel_threshold)
-    idx = _draw(probs, 1, generator).squeeze(1)
+    idx = _draw(_threshold(probs, rel_threshold), 1, generator).squeeze(1)
     return centres[idx].reshape(b, s, 2)

@@ -159,41 +159,23 @@ class _Block(nn.Module):
         cache: tuple[torch.Tensor, torch.Tensor],
         pos: int,
         bias: torch.Tensor,
-        scaled: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """One token x (N, d) at sequence position ``pos``; ``bias`` (L_max,) masks cache rows > pos.
 
         Works on 2D tensors throughout: decoding is a long chain of small ops, and dropping the
-        sequence axis saves a reshape or copy in most of them. ``scaled`` (from
-        :meth:`scaled_query_weights`, computed once per decode) folds the attention scale into
-        the query projections, saving a multiply per attention per step.
+        sequence axis saves a reshape or copy in most of them.
         """
         n, d = x.shape
-        if scaled is None:
-            scaled = self.scaled_query_weights()
-        w_qkv, b_qkv, w_q2, b_q2 = scaled
-        qkv = F.linear(self.ln1(x), w_qkv, b_qkv)
-        q = qkv[:, :d].view(n, self.g, self.r, self.hd)
+        qkv = self.qkv(self.ln1(x))
+        q = (qkv[:, :d] * (self.hd**-0.5)).view(n, self.g, self.r, self.hd)
         kv = qkv[:, d:].view(n, 2, self.g, self.hd)
         cache[0][..., pos] = kv[:, 0]
         cache[1][:, :, pos] = kv[:, 1]
         x = x + self.out1(_attend(q, cache[0], cache[1], bias, 0.0).view(n, d))
         kt, v, cbias = cross
-        q = F.linear(self.ln2(x), w_q2, b_q2).view(n, self.g, self.r, self.hd)
+        q = (self.q2(self.ln2(x)) * (self.hd**-0.5)).view(n, self.g, self.r, self.hd)
         x = x + self.out2(_attend(q, kt, v, cbias, 0.0).view(n, d))
         return x + self.mlp(self.ln3(x))
-
-    def scaled_query_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(qkv weight, qkv bias, q2 weight, q2 bias) with the query rows times ``hd ** -0.5``."""
-        d, scale = self.h * self.hd, self.hd**-0.5
-        row = torch.ones(self.qkv.out_features, dtype=self.qkv.weight.dtype, device=self.qkv.weight.device)
-        row[:d] = scale
-        return (
-            self.qkv.weight * row[:, None],
-            self.qkv.bias * row,
-            self.q2.weight * scale,
-            self.q2.bias * scale,
-        )
 
     def _cross_mlp(
         self, x: torch.Tensor, cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None], p: float
@@ -357,20 +339,14 @@ class TemporalModule(nn.Module):
             x = block(x, cross, cache)
         # biases[i] lets a step at position i see cache rows 0..i
         biases = torch.full((length, length), _NEG_INF, dtype=obs.dtype, device=obs.device).triu(1)
-        scaled = [block.scaled_query_weights() for block in self.blocks]
-        # token(cat(pos, pos - prev)) + step_pos + type, as one addmm on the rows (prev, pos) of
-        # `traj`: the linear map regrouped by input row, the per-step additions as its bias
-        w = self.token.weight  # (d, 4): position columns, then displacement columns
-        w_rows = torch.cat([-w[:, 2:], w[:, :2] + w[:, 2:]], dim=1).t()  # (4, d) for (prev, pos)
-        step_bias = self.step_pos + (self.token.bias + self.type_emb.weight[_TYPE_SELF])
-        w_head = self.head.weight.t()
-        # traj[:, k] is the position before future step k; steps are written as they are decoded
-        traj = obs.new_empty(n, self.pred_len + 1, 2)
-        traj[:, 0] = obs[:, -1]
-        traj[:, 1] = torch.addmm(self.head.bias, self.ln_f(x[:, -1]), w_head).add_(obs[:, -1])
-        for k, step in enumerate(range(self.obs_len, length)):
-            x = torch.addmm(step_bias[step], traj[:, k : k + 2].reshape(n, 4), w_rows)
-            for block, cross, cache, sc in zip(self.blocks, crosses, caches, scaled, strict=True):
-                x = block.step(x, cross, cache, step, biases[step], sc)
-            traj[:, k + 2] = torch.addmm(self.head.bias, self.ln_f(x), w_head).add_(traj[:, k + 1])
-        return traj[:, 1:]
+        prev = obs[:, -1]
+        pos = prev + self.head(self.ln_f(x[:, -1]))
+        out = [pos]
+        self_type = self.type_emb.weight[_TYPE_SELF]
+        for step in range(self.obs_len, length):
+            x = self.token(torch.cat([pos, pos - prev], dim=-1)) + (self.step_pos[step] + self_type)
+            for block, cross, cache in zip(self.blocks, crosses, caches, strict=True):
+                x = block.step(x, cross, cache, step, biases[step])
+            prev, pos = pos, pos + self.head(self.ln_f(x))
+            out.append(pos)
+        return torch.stack(out, dim=1)
