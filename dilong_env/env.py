@@ -9,7 +9,6 @@ it is drawn (`rendering`). Configuration follows highway-env: `default_config()`
 from __future__ import annotations
 
 import copy
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -75,7 +74,6 @@ class DiLongCrowdEnv(gym.Env):
             )
         self.render_mode = render_mode
         self._assets: dict[str, SceneAssets] = {}
-        self._replace_pool: dict[tuple, list[Episode]] = {}  # (scene, episode config, speed) -> episodes
         self._apply_config(merge_config(self.default_config(), config))
         self._episode: Episode | None = None
         #: Set to a dict to accumulate seconds per step phase (benchmarks/env_throughput.py does).
@@ -116,7 +114,8 @@ class DiLongCrowdEnv(gym.Env):
         self.observation_space = self.observation_type.space
         if old is not None and _assets_key(old) != _assets_key(config):
             self._assets = {}
-            self._replace_pool = {}
+        if old is None or _assets_key(old) != _assets_key(config) or _pool_key(old) != _pool_key(config):
+            self._replace_pool: dict[str, list[Episode]] = {}  # scene -> its replace episodes
 
     # ----------------------------------------------------------------- scene assets
     def _scene_assets(self, scene_id: str) -> SceneAssets:
@@ -193,14 +192,12 @@ class DiLongCrowdEnv(gym.Env):
         assets = self._scene_assets(scene_id)
         if assets.episode_candidates is None:
             assets.episode_candidates = _ReplayWithFreeStartGoal(assets)
-        speed = self.config["robot"]["preferred_speed"]
-        key = (scene_id, json.dumps(self.config["episode"], sort_keys=True), speed)
-        if key not in self._replace_pool:
-            self._replace_pool = {k: v for k, v in self._replace_pool.items() if k[0] != scene_id}
-            self._replace_pool[key] = replace_episodes(
-                assets.episode_candidates, scene_id, self.config["episode"], preferred_speed=speed
-            )
-        return self._replace_pool[key]
+        if scene_id not in self._replace_pool:
+            self._replace_pool[scene_id] = replace_episodes(
+                assets.episode_candidates, scene_id, self.config["episode"],
+                preferred_speed=self.config["robot"]["preferred_speed"],
+            )  # fmt: skip
+        return self._replace_pool[scene_id]
 
     def draw_episodes(self, n: int, rng: np.random.Generator, scene_id: str | None = None) -> list[Episode]:
         """``n`` distinct episodes of one scene (or all of the env's), for a manifest.
@@ -636,6 +633,11 @@ class DiLongCrowdEnv(gym.Env):
 
 
 # --------------------------------------------------------------------------- helpers
+def _pool_key(config: dict) -> tuple:
+    """Config parts the replace-protocol episode lists depend on (beyond the scene assets)."""
+    return repr(config["episode"]), config["robot"]["preferred_speed"]
+
+
 def _assets_key(config: dict) -> tuple:
     """Config parts the cached scene assets depend on."""
     return (

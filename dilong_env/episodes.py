@@ -126,19 +126,6 @@ def replace_episodes(
     return episodes
 
 
-def sample_replace_episode(
-    replay,
-    scene_id: str,
-    rng: np.random.Generator,
-    episode_cfg: dict,
-    seed: int | None = None,
-    preferred_speed: float | None = None,
-) -> Episode:
-    """The robot replaces a pedestrian drawn uniformly among the `replace_episodes` of the scene."""
-    episodes = replace_episodes(replay, scene_id, episode_cfg, seed, preferred_speed)
-    return episodes[int(rng.integers(len(episodes)))]
-
-
 def sample_random_episode(
     scene_id: str,
     free_space: np.ndarray,

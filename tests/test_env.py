@@ -292,12 +292,11 @@ def test_replace_episodes_are_reachable_at_the_preferred_speed(plaza_env: DiLong
         dist = float(np.hypot(episode.goal[0] - episode.start[0], episode.goal[1] - episode.start[1]))
         assert episode.time_limit * speed >= dist, episode
     # a robot slower than every walker's need finds no fair episode, and the error says why
-    from dilong_env.episodes import sample_replace_episode
+    from dilong_env.episodes import replace_episodes
 
     candidates = plaza_env._scene_assets(plaza_env.scene_ids[0]).episode_candidates
     with pytest.raises(ValueError, match="reachable in its time limit"):
-        sample_replace_episode(candidates, "synthetic:plaza", rng, plaza_env.config["episode"],
-                               preferred_speed=1e-3)  # fmt: skip
+        replace_episodes(candidates, "synthetic:plaza", plaza_env.config["episode"], preferred_speed=1e-3)
 
 
 def test_an_episode_replays_identically_after_other_episodes() -> None:
@@ -338,3 +337,13 @@ def test_draw_episodes_never_repeats_a_replace_episode(plaza_env: DiLongCrowdEnv
     assert len({e.replaced_agent for e in few}) == 3
     with pytest.raises(ValueError, match="at least 1"):
         plaza_env.draw_episodes(0, np.random.default_rng(0))
+
+
+def test_replace_episodes_follow_an_episode_config_change() -> None:
+    env = DiLongCrowdEnv(config=FAST)
+    scene = env.scene_ids[0]
+    every = env.replace_episodes(scene)
+    env.reset(seed=0, options={"config": {"episode": {"min_track_duration": 40.0}}})
+    longer = env.replace_episodes(scene)
+    assert 0 < len(longer) < len(every)
+    assert {e.replaced_agent for e in longer} < {e.replaced_agent for e in every}
