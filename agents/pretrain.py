@@ -182,7 +182,8 @@ def imitate(
     Plain cloning fits the teacher on the teacher's own states; a cloned policy then drifts into
     states the teacher never visited and fails there (on the plaza: social force reaches 0.45 of
     the held-apart goals, its clone 0.05). Each DAgger round lets the current policy drive, labels
-    what it sees with the teacher's actions, and refits on everything gathered so far.
+    what it sees with the teacher's actions, and refits on everything gathered so far (on the
+    plaza, measured, three rounds did not lift the clone either).
     Returns all demonstrations and, per round (0 = plain cloning), the driver's success rate and
     the fit's losses.
     """
@@ -214,11 +215,12 @@ def _mean_and_value(model: BaseAlgorithm, obs: dict[str, th.Tensor]) -> tuple[th
     if isinstance(model, PPO):
         policy = model.policy
         features = policy.extract_features(obs)
-        pi_features, vf_features = features if not policy.share_features_extractor else (features, features)
         if policy.share_features_extractor:
             # the critic's error must not reshape the shared extractor: fitting returns through it
             # (errors ~100x the action error at first) left the clone far off the teacher
-            vf_features = vf_features.detach()
+            pi_features, vf_features = features, features.detach()
+        else:
+            pi_features, vf_features = features
         latent_pi = policy.mlp_extractor.forward_actor(pi_features)
         latent_vf = policy.mlp_extractor.forward_critic(vf_features)
         return policy.action_net(latent_pi), policy.value_net(latent_vf).flatten()

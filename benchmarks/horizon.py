@@ -22,8 +22,16 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from benchmarks.machine import add_io_arguments, publish, save_figure
-from benchmarks.sweeps import SweepBudget, cap, score, sweep_payload, sweep_setup, train_point
+from benchmarks.machine import publish, save_figure
+from benchmarks.sweeps import (
+    SweepBudget,
+    add_sweep_arguments,
+    cap,
+    score,
+    sweep_payload,
+    sweep_setup,
+    train_point,
+)
 from dilong_env.tables import format_table
 
 NAME = "horizon"
@@ -133,17 +141,10 @@ def plot(records: list[dict[str, Any]], path: Path, samples: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_io_arguments(parser)
-    parser.add_argument("--runs", type=Path, default=Path("runs/bench"), help="Di-Long checkpoints")
-    parser.add_argument("--dataset", choices=sorted(DATASETS), default="sdd")
+    add_sweep_arguments(parser, DATASETS, "horizon")
     parser.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 30, 40, 50, 60])
     parser.add_argument("--stride", type=int, default=5, help="seconds between window starts")
-    parser.add_argument("--epochs", type=int, default=15, help="Di-Long training epochs per horizon")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--no-dilong", action="store_true", help="baselines only")
-    parser.add_argument("--quick", action="store_true", help="embedded plaza, 2 horizons, tiny training")
-    parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if any(h < 1 for h in args.horizons) or args.stride < 1:
         parser.error("--horizons and --stride must be positive whole seconds")

@@ -95,6 +95,20 @@ def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
         )
 
 
+def add_sweep_arguments(parser, datasets: dict, point: str) -> None:
+    """The options `sweep_setup` reads, shared by every sweep (``point``: what one sweep point is)."""
+    from benchmarks.machine import add_io_arguments
+
+    add_io_arguments(parser)
+    parser.add_argument("--runs", type=Path, default=Path("runs/bench"), help="Di-Long checkpoints")
+    parser.add_argument("--dataset", choices=sorted(datasets), default="sdd")
+    parser.add_argument("--epochs", type=int, default=15, help=f"Di-Long training epochs per {point}")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help=f"embedded plaza, 2 {point}s, tiny training")
+    parser.add_argument("--quiet", action="store_true")
+
+
 def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[int]) -> tuple:
     """(dataset, sorted points, budget, data_root, runs folder) of a sweep's command line.
 

@@ -19,8 +19,16 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from benchmarks.machine import add_io_arguments, publish, save_figure
-from benchmarks.sweeps import SweepBudget, cap, score, sweep_payload, sweep_setup, train_point
+from benchmarks.machine import publish, save_figure
+from benchmarks.sweeps import (
+    SweepBudget,
+    add_sweep_arguments,
+    cap,
+    score,
+    sweep_payload,
+    sweep_setup,
+    train_point,
+)
 from dilong_env.tables import format_table
 
 NAME = "teacher_length"
@@ -114,16 +122,9 @@ def plot(records: list[dict[str, Any]], references: list[dict[str, Any]], path: 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_io_arguments(parser)
-    parser.add_argument("--runs", type=Path, default=Path("runs/bench"), help="Di-Long checkpoints")
-    parser.add_argument("--dataset", choices=sorted(DATASETS), default="sdd")
+    add_sweep_arguments(parser, DATASETS, "anchor")
     parser.add_argument("--anchors", type=int, nargs="+", default=[0, 5, 10, 15, 20, 25, 29],
                         help="anchor times t_a in seconds, each in [0, 30)")  # fmt: skip
-    parser.add_argument("--epochs", type=int, default=15, help="Di-Long training epochs per anchor")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--quick", action="store_true", help="embedded plaza, 2 anchors, tiny training")
-    parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     bad = [a for a in args.anchors if not 0 <= a < PRED_S]
     if bad:
