@@ -10,8 +10,9 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
     forecast (B, N, S, H, 2) -> trajectory MLP    +-> agent MLP (shared) ----> e (B, N, agent_dim)
        (per sample, H*2 -> forecast_dim), then   /
        summed over S with forecast_weights -----/
+    obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
     e -> masked mean over agents (B, agent_dim), masked max over agents (B, agent_dim)
-    [r, mean, max, n_agents / N] -> Linear + ReLU -> features (B, features_dim)
+    [r, mean, max, n_agents / N, o] -> Linear + ReLU -> features (B, features_dim)
 
 Mean and max pooling make the output invariant to the order of the agents; padded agents
 (``agents_mask`` 0) are excluded with ``torch.where`` rather than multiplied by zero, so even
@@ -20,7 +21,10 @@ NaN) and the count feature tells the policy the scene is empty. Positions (goal 
 distance, agent offsets, forecast offsets) are divided by ``distance_scale`` metres to keep the
 inputs near unit scale; velocities, classes and heading are used as they are. Forecasts enter as
 offsets from the robot (as observed) and as displacements from the agent's current position, so
-the trajectory MLP sees the motion pattern independently of where the agent stands.
+the trajectory MLP sees the motion pattern independently of where the agent stands. The range
+scan (``obstacles``, absent when the env has ``n_rays: 0``) is divided by its cap, the space's
+upper bound, so 1 means "nothing within reach"; it is what keeps a policy off walls and static
+obstacles, which no other key shows.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import itertools
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
@@ -36,6 +41,7 @@ ROBOT_DIM = 7  # goal offset (2), goal distance, velocity (2), cos/sin heading
 AGENT_DIM = 10  # offset (2), velocity (2), class one-hot (6)
 REQUIRED_KEYS = ("robot", "agents", "agents_mask")
 FORECAST_KEYS = ("forecast", "forecast_weights")
+OBSTACLE_KEY = "obstacles"
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -48,13 +54,13 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 def infer_crowd_shapes(
     observation_space: gym.spaces.Dict, n_agents: int | None = None
 ) -> dict[str, int | None]:
-    """N, the per-agent width, S and H (None without forecasts) from a flat observation space."""
+    """N, the per-agent width, S and H (None without forecasts), R rays (None without a scan)."""
     spaces = observation_space.spaces
     missing = [k for k in REQUIRED_KEYS if k not in spaces]
     if missing:
         raise ValueError(f"observation space lacks {missing}; expected a DiLong-Crowd Dict observation")
     size = {k: int(spaces[k].shape[-1]) if len(spaces[k].shape) == 1 else None for k in spaces}
-    bad = [k for k in (*REQUIRED_KEYS, *FORECAST_KEYS) if k in spaces and size[k] is None]
+    bad = [k for k in (*REQUIRED_KEYS, *FORECAST_KEYS, OBSTACLE_KEY) if k in spaces and size[k] is None]
     if bad:
         raise ValueError(f"observation keys {bad} must be flat 1-D Boxes (the env's format)")
     n = size["agents_mask"]
@@ -75,11 +81,13 @@ def infer_crowd_shapes(
         if size["forecast"] % (n * s * 2):
             raise ValueError(f"forecast has {size['forecast']} values, not N*S*H*2 for N={n}, S={s}")
         h = size["forecast"] // (n * s * 2)
-    return {"n_agents": n, "agent_dim": size["agents"] // n, "samples": s, "horizon": h}
+    rays = size.get(OBSTACLE_KEY)
+    return {"n_agents": n, "agent_dim": size["agents"] // n, "samples": s, "horizon": h, "rays": rays}
 
 
 class CrowdFeaturesExtractor(BaseFeaturesExtractor):
-    """Robot MLP + shared per-agent encoder (state, weighted forecast summary) + masked mean/max pool."""
+    """Robot MLP + shared per-agent encoder (state, weighted forecast summary) + masked mean/max pool
+    + range-scan MLP."""
 
     def __init__(
         self,
@@ -89,6 +97,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         robot_dim: int = 64,
         agent_dim: int = 64,
         forecast_dim: int = 32,
+        obstacle_dim: int = 32,
         distance_scale: float = 10.0,
     ):
         super().__init__(observation_space, features_dim)
@@ -106,7 +115,16 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             self.forecast_net = _mlp([self.horizon * 4, forecast_dim, forecast_dim])
             agent_in += forecast_dim
         self.agent_net = _mlp([agent_in, agent_dim, agent_dim])
-        self.head = _mlp([robot_dim + 2 * agent_dim + 1, features_dim])
+        self.rays = shapes["rays"]
+        head_in = robot_dim + 2 * agent_dim + 1
+        if self.rays:
+            high = observation_space.spaces[OBSTACLE_KEY].high
+            if not (np.isfinite(high).all() and (high > 0).all()):
+                raise ValueError(f"{OBSTACLE_KEY} space needs a finite positive upper bound, got {high}")
+            self.register_buffer("ray_range", th.as_tensor(high, dtype=th.float32), persistent=False)
+            self.obstacle_net = _mlp([self.rays, obstacle_dim, obstacle_dim])
+            head_in += obstacle_dim
+        self.head = _mlp([head_in, features_dim])
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Features (B, features_dim) of a batch of flat observations."""
@@ -138,4 +156,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         mean = th.where(keep, emb, th.zeros_like(emb)).sum(dim=1) / count.clamp(min=1.0)
         masked = th.where(keep, emb, th.full_like(emb, -1e9))
         peak = th.where(count > 0, masked.max(dim=1).values, th.zeros_like(mean))
-        return self.head(th.cat([self.robot_net(robot), mean, peak, count / n], dim=1))
+        pooled = [self.robot_net(robot), mean, peak, count / n]
+        if self.rays:
+            pooled.append(self.obstacle_net(observations[OBSTACLE_KEY].float() / self.ray_range))
+        return self.head(th.cat(pooled, dim=1))

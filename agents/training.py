@@ -94,6 +94,7 @@ class TrainConfig:
     robot_dim: int = 64  # robot-state MLP width
     agent_dim: int = 64  # per-agent encoder width
     forecast_dim: int = 32  # forecast-trajectory MLP width
+    obstacle_dim: int = 32  # range-scan MLP width
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (in [-1, 1] action units)
     # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
@@ -352,6 +353,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "robot_dim": config.robot_dim,
             "agent_dim": config.agent_dim,
             "forecast_dim": config.forecast_dim,
+            "obstacle_dim": config.obstacle_dim,
         },
         "net_arch": list(config.net_arch),
         "log_std_init": config.log_std_init,

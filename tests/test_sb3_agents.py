@@ -57,6 +57,8 @@ def _batch(space: gym.spaces.Dict, n_real: list[int], seed: int = 0) -> dict[str
         )
         w = th.rand(b, n, s, generator=g)
         obs["forecast_weights"] = (w / w.sum(-1, keepdim=True) * mask[..., None]).reshape(b, -1)
+    if shapes["rays"]:
+        obs["obstacles"] = th.rand(b, shapes["rays"], generator=g) * float(space["obstacles"].high[0])
     return obs
 
 
@@ -112,9 +114,29 @@ def test_extractor_ignores_padding_and_handles_no_agents() -> None:
     assert all(th.isfinite(p.grad).all() for p in ext.parameters() if p.grad is not None)
 
 
+def test_extractor_sees_the_range_scan() -> None:
+    # the scan is the only key that shows walls and static obstacles: a wall ahead must change the
+    # features, and an env without rays must still build an extractor (without the obstacle MLP)
+    th.manual_seed(0)
+    space = _space(4, 2, 3)
+    ext = CrowdFeaturesExtractor(space, features_dim=16)
+    obs = _batch(space, [2])
+    near = dict(obs, obstacles=th.full_like(obs["obstacles"], 0.1))
+    far = dict(obs, obstacles=th.full_like(obs["obstacles"], float(space["obstacles"].high[0])))
+    assert not th.allclose(ext(near), ext(far))
+    cfg = merge_config(DEFAULT_CONFIG["observation"], {"type": "kinematics", "n_rays": 0})
+    blind = make_observation_type(cfg).space
+    assert "obstacles" not in blind.spaces and infer_crowd_shapes(blind)["rays"] is None
+    ext = CrowdFeaturesExtractor(blind, features_dim=16)
+    assert not hasattr(ext, "obstacle_net") and ext(_batch(blind, [1])).shape == (1, 16)
+
+
 def test_infer_shapes_rejects_inconsistent_spaces() -> None:
     space = _space(4, 3, 5)
-    assert infer_crowd_shapes(space) == {"n_agents": 4, "agent_dim": 10, "samples": 3, "horizon": 5}
+    rays = DEFAULT_CONFIG["observation"]["n_rays"]
+    assert infer_crowd_shapes(space) == {
+        "n_agents": 4, "agent_dim": 10, "samples": 3, "horizon": 5, "rays": rays
+    }  # fmt: skip
     with pytest.raises(ValueError, match="n_agents=5"):
         infer_crowd_shapes(space, n_agents=5)
     partial = gym.spaces.Dict({k: v for k, v in space.spaces.items() if k != "forecast_weights"})
