@@ -29,7 +29,13 @@ import numpy as np
 from dilong_env.observations import observation_shapes
 from dilong_env.world import WorldConfig
 from predictors.data.scene import AGENT_CLASSES
-from predictors.social_force import SocialForceConfig, agent_repulsion, clamp_speed, desired_force
+from predictors.social_force import (
+    SocialForceConfig,
+    agent_repulsion,
+    clamp_speed,
+    desired_force,
+    obstacle_repulsion,
+)
 
 _EPS = 1e-9
 
@@ -155,6 +161,24 @@ class _BasePolicy:
             ranges=np.asarray(obs["obstacles"], np.float64) if "obstacles" in obs else None,
         )
 
+    def _scan_points(self, ranges: np.ndarray | None, nearest_only: bool = False) -> np.ndarray:
+        """(P, 2) obstacle surface points the range scan hit, in the observation frame (m).
+
+        ``nearest_only`` keeps the rays that are local minima of the range (circularly, misses
+        counted as infinitely far): one point per obstacle face, its point nearest the robot, as
+        Helbing's wall force takes it. Otherwise every ray that hit gives a point.
+        """
+        if ranges is None or len(ranges) == 0:
+            return np.zeros((0, 2))
+        n = len(ranges)
+        r = np.where(ranges < self._ray_range - 1e-6, ranges, np.inf)
+        keep = np.isfinite(r)
+        if nearest_only:
+            # strict on one side, so a flat run of equal ranges keeps only its first ray
+            keep &= ((r < np.roll(r, 1)) & (r <= np.roll(r, -1))) | (n == 1)
+        ang = np.flatnonzero(keep) * (2 * np.pi / n)
+        return (r[keep] + self.robot_radius)[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
     def _goal_velocity(self, goal: np.ndarray, slow_radius: float = 1.0) -> np.ndarray:
         """Preferred speed toward the goal, scaled down linearly inside ``slow_radius`` metres."""
         d = float(math.hypot(goal[0], goal[1]))
@@ -189,13 +213,20 @@ class GoalPolicy(_BasePolicy):
 
 
 # --------------------------------------------------------------------------- social force
+#: The robot's social-force parameters: the walkers' defaults, but with twice the wall force's
+#: decay length (0.4 m), which the env needs, since any wall contact ends the episode (measured:
+#: 18 of plaza-5's 20 episodes reached against 16 at 0.2 m, and 30 of sdd-test-random's 60 against 28).
+ROBOT_SOCIAL_FORCE = SocialForceConfig(wall_range=0.4)
+
+
 class SocialForcePolicy(_BasePolicy):
     """The robot as a social-force walker among the observed agents (who do not react to it here).
 
     The robot sits at the origin of the observation frame with its observed velocity; the observed
-    agents push it with the anticipatory, anisotropic repulsion of `predictors.social_force`.
-    The output is the model's velocity after one Euler step of ``env.dt``, capped at max_speed.
-    Walls are not in the observation, so they exert no force.
+    agents push it with the anticipatory, anisotropic repulsion of `predictors.social_force`, and
+    walls and static obstacles with its wall force, from the range scan's nearest point of each
+    obstacle face (`_scan_points`). The output is the model's velocity after one Euler step of
+    ``env.dt``, capped at max_speed.
     """
 
     name = "social-force"
@@ -208,7 +239,7 @@ class SocialForcePolicy(_BasePolicy):
     def reset(self, env: Any) -> None:
         """Read config constants; the model's body radius and speed default to the robot's."""
         super().reset(env)
-        base = self.sf_config or SocialForceConfig()
+        base = self.sf_config or ROBOT_SOCIAL_FORCE
         self._cfg = dataclasses.replace(base, radius=self.robot_radius, desired_speed=self.preferred_speed)
 
     def desired_velocity(self, view: _View) -> np.ndarray:
@@ -223,6 +254,9 @@ class SocialForcePolicy(_BasePolicy):
             mask = np.zeros((len(pos), len(pos)), bool)
             mask[0, 1:] = True  # only the others act on the robot; their mutual forces are irrelevant
             force = force + agent_repulsion(pos, vel, radii, cfg, mask)[0]
+        walls = self._scan_points(view.ranges, nearest_only=True)
+        if len(walls):
+            force = force + obstacle_repulsion(pos[:1], walls[:, None].repeat(2, axis=1), cfg)[0]
         return clamp_speed((view.velocity + self.dt * force)[None], self.max_speed)[0]
 
     def act(self, obs: dict, env: Any) -> np.ndarray:
@@ -439,14 +473,9 @@ class ForecastMPCPolicy(_BasePolicy):
         centre must keep its radius plus ``obstacle_margin`` from all of them. Rollout points
         where ``alive`` (K, M) is False (the goal was reached before) do not count.
         """
-        if ranges is None or len(ranges) == 0:
+        pts = self._scan_points(ranges)
+        if len(pts) == 0:
             return np.zeros(len(robot))
-        n = len(ranges)
-        hit_rays = ranges < self._ray_range - 1e-6
-        if not hit_rays.any():
-            return np.zeros(len(robot))
-        ang = np.arange(n)[hit_rays] * (2 * np.pi / n)
-        pts = (ranges[hit_rays] + self.robot_radius)[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
         d2 = ((robot[:, :, None, :] - pts[None, None]) ** 2).sum(axis=-1).min(axis=2)  # (K, M)
         hit = d2 < (self.robot_radius + self.cfg.obstacle_margin) ** 2
         hit[:, 0] = False  # where the robot is now: touching already is the env's business

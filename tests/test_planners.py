@@ -17,7 +17,8 @@ from agents.planners import (
     unicycle_action,
 )
 from dilong_env.env import DiLongCrowdEnv
-from dilong_env.episodes import Episode
+from dilong_env.episodes import Episode, read_manifest
+from dilong_env.manifests import manifest_path
 from predictors.data import catalog
 from predictors.data.scene import PEDESTRIAN, Scene, Track
 
@@ -183,6 +184,40 @@ def test_social_force_reacts_to_the_crossing_pedestrian_but_is_caught(crossing) 
     assert info["collision"] and info["contacts"][0]["kind"] == "pedestrian"
     assert info["time"] > goal_info["time"]
     assert max(lateral) > 0.5  # it swerved toward +y, with the walker
+
+
+def test_social_force_is_pushed_off_scanned_walls() -> None:
+    env = DiLongCrowdEnv(config=FAST)
+    obs, _ = env.reset(seed=0)
+    policy = SocialForcePolicy()
+    policy.reset(env)
+    n_rays, reach = len(obs["obstacles"]), env.config["observation"]["ray_range"]
+    free = dict(obs, agents_mask=np.zeros_like(obs["agents_mask"]), agents=np.zeros_like(obs["agents"]))
+    free["robot"] = np.array([10.0, 0.0, 10.0, 1.2, 0.0, 1.0, 0.0], np.float32)  # goal 10 m ahead (+x)
+    free["obstacles"] = np.full(n_rays, reach, np.float32)  # nothing in reach
+    clear = policy.desired_velocity(policy._view(free))
+    ahead, left = np.full(n_rays, reach, np.float32), np.full(n_rays, reach, np.float32)
+    angles = np.arange(n_rays) * 2 * np.pi / n_rays
+    ahead[np.cos(angles) > 0.9] = 0.15  # a wall just ahead, across the way to the goal
+    left[np.sin(angles) > 0.9] = 0.15  # a wall along the +y side
+    blocked = policy.desired_velocity(policy._view(dict(free, obstacles=ahead)))
+    beside = policy.desired_velocity(policy._view(dict(free, obstacles=left)))
+    assert blocked[0] < clear[0] - 0.5  # braked hard in front of the wall
+    assert beside[1] < -0.2 and abs(clear[1]) < 1e-9  # pushed away from the side wall
+    # one point per obstacle face: the wall ahead is one face, however many rays see it
+    assert len(policy._scan_points(ahead, nearest_only=True)) == 1
+    assert len(policy._scan_points(ahead)) == int((np.cos(angles) > 0.9).sum())
+
+
+def test_social_force_goes_around_the_obstacle_goal_runs_into() -> None:
+    # plaza-5's episode 3 starts beside an obstacle that the straight line to the goal crosses
+    episode = read_manifest(manifest_path("plaza-5"))[3]
+    env = DiLongCrowdEnv(config={**FAST, "scene": episode.scene, "predictor": "none",
+                                 "observation": {"type": "kinematics"}})  # fmt: skip
+    goal_info, _ = run(env, GoalPolicy(), episode)
+    assert goal_info["collision"] and goal_info["contacts"][0]["kind"] == "obstacle"
+    sf_info, _ = run(env, SocialForcePolicy(), episode)
+    assert sf_info["success"] and not sf_info["collision"]
 
 
 def test_forecast_age_is_estimated_from_the_observation(crossing) -> None:
