@@ -1,7 +1,7 @@
 """Behaviour cloning from a classical planner, to start an SB3 policy where the planner stands.
 
 A policy trained from scratch on replayed crowds barely leaves its random start in the step
-budgets a CPU allows (PPO at 100k SDD steps: no success at all). CrowdNav starts its RL from
+budgets a CPU allows (PPO at 100k SDD steps: 0.03 of the test goals). CrowdNav starts its RL from
 imitation of ORCA demonstrations for the same reason. Here a planner (`agents.planners`) drives
 the training env for ``steps`` env steps; the policy's action mean is then fitted to the
 planner's actions (mean-squared error, the policy's log std left as configured, so PPO still
@@ -180,8 +180,8 @@ def imitate(
     """Behaviour cloning, then ``rounds`` DAgger rounds (Ross et al. 2011) of ``steps`` env steps each.
 
     Plain cloning fits the teacher on the teacher's own states; a cloned policy then drifts into
-    states the teacher never visited and fails there (on the plaza: social force reaches 0.45 of
-    the held-apart goals, its clone 0.05). Each DAgger round lets the current policy drive, labels
+    states the teacher never visited and fails there (on the plaza: social force reaches 0.90 of
+    the held-apart goals, its clone 0.15). Each DAgger round lets the current policy drive, labels
     what it sees with the teacher's actions, and refits on everything gathered so far (on the
     plaza, measured, three rounds did not lift the clone either).
     Returns all demonstrations and, per round (0 = plain cloning), the driver's success rate and
