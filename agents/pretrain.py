@@ -1,7 +1,7 @@
 """Behaviour cloning from a classical planner, to start an SB3 policy where the planner stands.
 
 A policy trained from scratch on replayed crowds barely leaves its random start in the step
-budgets a CPU allows (PPO at 100k SDD steps: 0.03 of the test goals). CrowdNav starts its RL from
+budgets a CPU allows (PPO at 50k SDD steps: 0-2 % of the test goals). CrowdNav starts its RL from
 imitation of ORCA demonstrations for the same reason. Here a planner (`agents.planners`) drives
 the training env for ``steps`` env steps; the policy's action mean is then fitted to the
 planner's actions (mean-squared error, the policy's log std left as configured, so PPO still
