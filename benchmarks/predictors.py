@@ -53,11 +53,12 @@ def run(
     for dataset in datasets:
         for setting in settings:
             try:
-                load_eval_windows(EvalConfig(dataset=dataset, setting=setting, data_root=data_root))
+                windows = load_eval_windows(EvalConfig(dataset=dataset, setting=setting, data_root=data_root))
             except DataNotFoundError as exc:
                 print(f"skipping {dataset} {setting}-term: {exc}")
                 continue
-            methods = [(m, m, None) for m in BASELINES]
+            # (label, predictor name, checkpoint, the predictor when already built)
+            methods = [(m, m, None, None) for m in BASELINES]
             for label, path in dilong.items() if dataset in ("sdd", "synthetic") else ():
                 try:
                     predictor = make_predictor("dilong", checkpoint=path)
@@ -67,11 +68,11 @@ def run(
                 want = SETTINGS[setting]
                 if (predictor.fps, predictor.obs_len, predictor.pred_len) == (want.fps, want.obs_len,
                                                                              want.pred_len):  # fmt: skip
-                    methods.append((label, "dilong", path))
-            for label, name, checkpoint in methods:
+                    methods.append((label, "dilong", path, predictor))
+            for label, name, checkpoint, built in methods:
                 cfg = EvalConfig(predictor=name, dataset=dataset, setting=setting, seeds=seeds,
                                  checkpoint=checkpoint, data_root=data_root)  # fmt: skip
-                r = evaluate(cfg, progress=False)
+                r = evaluate(cfg, progress=False, windows=windows, predictor=built)
                 records.append({"method": label, "quoted": False, **r})
             for label, ade, fde, nll, mr in PAPER_ROWS.get((dataset, setting), []):
                 quoted = {"ade": ade, "fde": fde, "kde_nll": nll, "miss_rate": mr, "unit": "px"}

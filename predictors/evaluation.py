@@ -155,10 +155,26 @@ def forecast_windows(
     return out
 
 
-def evaluate(config: EvalConfig, progress: bool = True) -> dict:
-    """Run the evaluation and return the result record (the ``--json`` contents)."""
-    windows = load_eval_windows(config)
-    predictor, setup = build_predictor(config)
+def evaluate(
+    config: EvalConfig,
+    progress: bool = True,
+    *,
+    windows: Windows | None = None,
+    predictor: Predictor | None = None,
+) -> dict:
+    """Run the evaluation and return the result record (the ``--json`` contents).
+
+    ``windows`` (the config's test windows) and ``predictor`` (built for its setting), when the
+    caller already holds them, are used instead of loading them again; a predictor given here
+    is still checked against the setting.
+    """
+    if windows is None:
+        windows = load_eval_windows(config)
+    if predictor is None:
+        predictor, setup = build_predictor(config)
+    else:
+        _check_setting(predictor, config.forecast_setting, config.checkpoint or predictor.name)
+        setup = {}
     key = (config.dataset, config.setting)
     threshold, unit = MISS_THRESHOLDS[key]
     pixels = unit == "px"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dilong_env.cli import main
-from predictors.evaluation import EvalConfig, evaluate
+from predictors.evaluation import EvalConfig, build_predictor, evaluate, load_eval_windows
 
 KEYS = {"predictor", "dataset", "setting", "split", "unit", "n_agents", "ade", "fde", "kde_nll", "miss_rate",
         "ade_std", "fde_std"}  # fmt: skip
@@ -51,6 +51,19 @@ def test_oracle_is_exact_and_cv_is_deterministic(small_root: Path) -> None:
     cv = evaluate(EvalConfig(predictor="cv", data_root=str(small_root), seeds=2), progress=False)
     assert cv["ade_std"] == 0.0 and cv["kde_nll"] is None  # all samples equal: KDE undefined
     assert cv["ade"] > 0 and cv["fde_m"] < cv["fde"]  # pixels are smaller than metres here
+
+
+def test_evaluate_reuses_given_windows_and_predictor(small_root: Path) -> None:
+    cfg = EvalConfig(predictor="dilong", data_root=str(small_root), seeds=1)
+    windows = load_eval_windows(cfg)
+    built, _ = build_predictor(cfg)
+    by_name = evaluate(cfg, progress=False)
+    given = evaluate(cfg, progress=False, windows=windows, predictor=built)
+    assert {k: given[k] for k in KEYS} == {k: by_name[k] for k in KEYS}
+    # a predictor built for another setting is still refused
+    short = EvalConfig(predictor="cv", setting="short", data_root=str(small_root))
+    with pytest.raises(ValueError, match="short-term setting"):
+        evaluate(short, progress=False, windows=windows, predictor=built)
 
 
 def test_sampled_baseline_fits_on_train_and_beats_cv(data_root: Path, cache_dir: Path) -> None:
