@@ -46,7 +46,7 @@ def run(
     Di-Long checkpoints (trained on SDD) are scored on SDD only.
     """
     from predictors.data.errors import DataNotFoundError
-    from predictors.evaluation import SETTINGS, EvalConfig, evaluate, load_eval_windows
+    from predictors.evaluation import SETTINGS, EvalConfig, evaluate, fits_setting, load_eval_windows
     from predictors.registry import make_predictor
 
     records = []
@@ -65,9 +65,7 @@ def run(
                 except (FileNotFoundError, ValueError) as exc:
                     print(f"skipping {label}: {exc}")
                     continue
-                want = SETTINGS[setting]
-                if (predictor.fps, predictor.obs_len, predictor.pred_len) == (want.fps, want.obs_len,
-                                                                             want.pred_len):  # fmt: skip
+                if fits_setting(predictor, SETTINGS[setting]):
                     methods.append((label, "dilong", path, predictor))
             for label, name, checkpoint, built in methods:
                 cfg = EvalConfig(predictor=name, dataset=dataset, setting=setting, seeds=seeds,

@@ -99,10 +99,16 @@ def build_predictor(config: EvalConfig) -> tuple[Predictor, dict]:
     return predictor, {}
 
 
-def _check_setting(predictor: Predictor, setting: ForecastSetting, source: object) -> None:
+def fits_setting(predictor: Predictor, setting: ForecastSetting) -> bool:
+    """Whether a predictor works at the setting's fps with its observed + predicted steps."""
     got = (predictor.fps, predictor.obs_len, predictor.pred_len)
-    want = (setting.fps, setting.obs_len, setting.pred_len)
-    if not np.allclose(got, want):
+    return bool(np.allclose(got, (setting.fps, setting.obs_len, setting.pred_len)))
+
+
+def _check_setting(predictor: Predictor, setting: ForecastSetting, source: object) -> None:
+    if not fits_setting(predictor, setting):
+        got = (predictor.fps, predictor.obs_len, predictor.pred_len)
+        want = (setting.fps, setting.obs_len, setting.pred_len)
         raise ValueError(
             f"predictor {predictor.name} ({source}) works at fps {got[0]:g} with {got[1]}+{got[2]} steps, "
             f"but the {setting.name}-term setting needs fps {want[0]:g} with {want[1]}+{want[2]}"
