@@ -194,9 +194,12 @@ def test_sample_waypoints_conditioned_on_goals() -> None:
 
 
 # ------------------------------------------------------------------ temporal module
-def test_temporal_module_cache_decoding_matches_teacher_forcing() -> None:
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_temporal_module_cache_decoding_matches_teacher_forcing(chunk: int) -> None:
     torch.manual_seed(0)
-    tm = TemporalModule(3, 6, 32, 2, 6, 3, d_model=16, n_layers=2, n_heads=4, kv_heads=2, patch_size=8).eval()
+    tm = TemporalModule(
+        3, 6, 32, 2, 6, 3, d_model=16, n_layers=2, n_heads=4, kv_heads=2, patch_size=8, chunk=chunk
+    ).eval()
     torch.nn.init.normal_(tm.head.weight, std=0.3)
     z_hat = torch.rand(6, 2, 32, 32)
     sem = torch.rand(2, 6, 32, 32)
@@ -211,6 +214,26 @@ def test_temporal_module_cache_decoding_matches_teacher_forcing() -> None:
     assert out.shape == (6, 6, 2)
     assert torch.isfinite(out).all()
     torch.testing.assert_close(again, out, atol=1e-5, rtol=1e-5)
+
+
+def test_chunked_tokens_see_only_earlier_chunks() -> None:
+    """With 3 positions a token, changing a future position moves only the later chunks' outputs."""
+    torch.manual_seed(0)
+    tm = TemporalModule(3, 6, 32, 2, 0, 0, d_model=16, n_layers=1, n_heads=2, patch_size=8, chunk=3).eval()
+    torch.nn.init.normal_(tm.head.weight, std=0.3)
+    mem = tm.memory(torch.rand(2, 2, 32, 32))
+    obs, fut = torch.randn(2, 3, 2) * 0.1, torch.randn(2, 6, 2) * 0.1
+    moved = fut.clone()
+    moved[:, 1] += 0.5  # inside the first chunk
+    with torch.no_grad():
+        a, b = tm(obs, fut, mem), tm(obs, moved, mem)
+    torch.testing.assert_close(a[:, :3], b[:, :3])  # the first chunk sees only the observed rows
+    assert (a[:, 3:] - b[:, 3:]).abs().amax() > 1e-3
+    with pytest.raises(ValueError, match="chunk must be a positive divisor of pred_len 6"):
+        TemporalModule(3, 6, 32, chunk=4)
+    with pytest.raises(ValueError, match="teacher's pred_len - K_a = 15, got 2"):
+        DiLongConfig(chunk=2)
+    assert DiLongConfig(chunk=2, distillation="none").chunk == 2  # no teacher temporal module
 
 
 # ------------------------------------------------------------------ model
@@ -229,8 +252,9 @@ def test_config_defaults_and_validation() -> None:
         DiLongConfig(grid=48)
 
 
-def test_student_and_teacher_shapes() -> None:
-    cfg = tiny()
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_student_and_teacher_shapes(chunk: int) -> None:
+    cfg = tiny(chunk=chunk)
     net = DiLongNet(cfg)
     k_p, k_f, k_a, g = cfg.obs_len, cfg.pred_len, cfg.k_a, cfg.grid
     batch = make_batch(cfg, b=2)
@@ -251,6 +275,8 @@ def test_student_and_teacher_shapes() -> None:
     assert float(terms["total"]) == pytest.approx(
         float(terms["goal"]) + cfg.lambda_traj * float(terms["traj"])
     )
+    samples = net.predict(batch, 4, torch.Generator().manual_seed(0))
+    assert samples.shape == (2, 4, k_f, 2) and torch.isfinite(samples).all()
 
 
 def test_a_tiny_batch_can_be_overfitted() -> None:

@@ -90,6 +90,7 @@ class DiLongConfig:
     kv_heads: int = 1  # key/value heads shared by the query heads: 1 = multi-query, n_heads = standard
     ff_mult: int = 4  # MLP hidden width = ff_mult * d_model
     dropout: float = 0.0
+    chunk: int = 1  # future positions per temporal token (1: one token per step, as in the paper)
     patch_size: int = 8  # ViT patch side, cells
     temperature: float = 1.8  # on the logits before the sigmoid when sampling (Y-Net: 1.8 long, 1.0 short)
     ttst: bool = True  # Y-Net's test-time sampling trick for the goals
@@ -122,6 +123,12 @@ class DiLongConfig:
             raise ValueError(f"need obs_len >= 1 and pred_len >= 2, got {self.obs_len}, {self.pred_len}")
         if not 0 <= self.anchor < self.pred_len:
             raise ValueError(f"anchor K_a must be in [0, pred_len = {self.pred_len}), got {self.anchor}")
+        lengths = {"pred_len": self.pred_len}
+        if self.distillation in ("trajectory", "full"):  # the teacher's temporal module is built
+            lengths["the teacher's pred_len - K_a"] = self.pred_len - self.anchor
+        for what, steps in lengths.items():
+            if self.chunk < 1 or steps % self.chunk:
+                raise ValueError(f"chunk must be a positive divisor of {what} = {steps}, got {self.chunk}")
         if self.distillation not in _DISTILLATIONS:
             raise ValueError(f"distillation must be one of {_DISTILLATIONS}, got {self.distillation!r}")
         multiple = 2 ** len(self.unet_encoder)
@@ -194,6 +201,7 @@ class DiLongNet(nn.Module):
             patch_size=c.patch_size,
             ff_mult=c.ff_mult,
             dropout=c.dropout,
+            chunk=c.chunk,
         )
 
     # ----------------------------------------------------------------- helpers

@@ -133,49 +133,18 @@ class _Block(nn.Module):
         return bias.repeat(self.r, 1)  # rows ordered (head in group, step)
 
     def forward(
-        self,
-        x: torch.Tensor,
-        cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
-        cache: tuple[torch.Tensor, torch.Tensor] | None = None,
+        self, x: torch.Tensor, cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
     ) -> torch.Tensor:
-        """A whole sequence x (N, T, d), causally; fills ``cache`` (keys, values) rows 0..T-1 if given."""
+        """A whole sequence x (N, T, d), causally."""
         p = self.p if self.training else 0.0
         t = x.shape[1]
         qkv = self.qkv(self.ln1(x))
         d = self.h * self.hd
         q = self._queries(qkv[..., :d])
         kt, v = self._kv(qkv[..., d:])
-        if cache is not None:
-            cache[0][..., :t] = kt
-            cache[1][:, :, :t] = v
         a = _attend(q, kt, v, self._causal(t, x.device, x.dtype) if t > 1 else None, p)
         x = x + self.drop(self.out1(self._merge(a, t)))
         return self._cross_mlp(x, cross, p)
-
-    def step(
-        self,
-        x: torch.Tensor,
-        cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
-        cache: tuple[torch.Tensor, torch.Tensor],
-        pos: int,
-        bias: torch.Tensor,
-    ) -> torch.Tensor:
-        """One token x (N, d) at sequence position ``pos``; ``bias`` (L_max,) masks cache rows > pos.
-
-        Works on 2D tensors throughout: decoding is a long chain of small ops, and dropping the
-        sequence axis saves a reshape or copy in most of them.
-        """
-        n, d = x.shape
-        qkv = self.qkv(self.ln1(x))
-        q = (qkv[:, :d] * (self.hd**-0.5)).view(n, self.g, self.r, self.hd)
-        kv = qkv[:, d:].view(n, 2, self.g, self.hd)
-        cache[0][..., pos] = kv[:, 0]
-        cache[1][:, :, pos] = kv[:, 1]
-        x = x + self.out1(_attend(q, cache[0], cache[1], bias, 0.0).view(n, d))
-        kt, v, cbias = cross
-        q = (self.q2(self.ln2(x)) * (self.hd**-0.5)).view(n, self.g, self.r, self.hd)
-        x = x + self.out2(_attend(q, kt, v, cbias, 0.0).view(n, d))
-        return x + self.mlp(self.ln3(x))
 
     def _cross_mlp(
         self, x: torch.Tensor, cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None], p: float
@@ -187,6 +156,58 @@ class _Block(nn.Module):
         return x + self.drop(self.mlp(self.ln3(x)))
 
 
+class _DecodeBlock:
+    """One :class:`_Block` prepared for autoregressive decoding of N sequences against one memory.
+
+    Decoding is a long chain of small ops whose cost on a CPU is mostly per-op overhead and
+    reading the caches, so the attention scale is folded into the query weights once per call,
+    and a step at position ``pos`` attends to cache rows ``0..pos`` as slices (no causal bias to
+    add, and on average about half the rows of the full cache). Folding the output projections
+    into the values as well was measured slower: it multiplies the cache by ``n_heads^2 / kv_heads``.
+    The results equal :meth:`_Block.forward` up to float rounding (a test decodes and checks that
+    teacher forcing reproduces the output).
+    """
+
+    def __init__(
+        self, block: _Block, cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None], length: int
+    ):
+        n = cross[0].shape[0]
+        g, hd, d = block.g, block.hd, block.h * block.hd
+        self.block, self.cross, self.d = block, cross, d
+        scale = torch.ones_like(block.qkv.bias)
+        scale[:d] = hd**-0.5
+        self.w_qkv = (block.qkv.weight * scale[:, None]).t().contiguous()
+        self.b_qkv = block.qkv.bias * scale
+        self.w_q2 = (block.q2.weight * hd**-0.5).t().contiguous()
+        self.b_q2 = block.q2.bias * hd**-0.5
+        self.keys = block.qkv.weight.new_empty(n, g, hd, length)  # transposed, like the memory's
+        self.values = block.qkv.weight.new_empty(n, g, length, hd)
+
+    def prefill(self, x_in: torch.Tensor) -> None:
+        """Cache rows 0..T-1 from the block's input x_in (N, T, d) of the observed tokens."""
+        t = x_in.shape[1]
+        kt, v = self.block._kv(self.block.qkv(self.block.ln1(x_in))[..., self.d :])
+        self.keys[..., :t] = kt
+        self.values[:, :, :t] = v
+
+    def step(self, x: torch.Tensor, pos: int) -> torch.Tensor:
+        """One token x (N, d) at sequence position ``pos``."""
+        n, d = x.shape
+        blk = self.block
+        g, r, hd = blk.g, blk.r, blk.hd
+        qkv = torch.addmm(self.b_qkv, blk.ln1(x), self.w_qkv)
+        kv = qkv[:, d:].view(n, 2, g, hd)
+        self.keys[..., pos] = kv[:, 0]
+        self.values[:, :, pos] = kv[:, 1]
+        q = qkv[:, :d].view(n, g, r, hd)
+        a = _attend(q, self.keys[..., : pos + 1], self.values[:, :, : pos + 1], None, 0.0)
+        x = x + blk.out1(a.view(n, d))
+        kt, v, cbias = self.cross
+        q = torch.addmm(self.b_q2, blk.ln2(x), self.w_q2).view(n, g, r, hd)
+        x = x + blk.out2(_attend(q, kt, v, cbias, 0.0).view(n, d))
+        return x + blk.mlp(blk.ln3(x))
+
+
 class TemporalModule(nn.Module):
     """T(u_p, u_G): observed positions (N, obs_len, 2) -> future positions (N, pred_len, 2), normalised.
 
@@ -194,6 +215,12 @@ class TemporalModule(nn.Module):
     ``n_semantic`` that of the crop ``M`` (0 without the map). ``neighbour_len`` is the number
     of observed rows of each neighbour, or 0 to build no social tokens. ``kv_heads`` (default
     ``n_heads``, standard multi-head attention) key/value heads are shared by the query heads.
+
+    ``chunk`` future positions share one token (default 1: one token per step, GPT-style). With
+    ``chunk = c`` each future token embeds c consecutive positions and their displacements, and
+    each output predicts the next c displacements at once, so decoding takes ``pred_len / c``
+    steps instead of ``pred_len``: the decode's cost is per step (a chain of small ops), and the
+    observed rows stay one token each.
     """
 
     def __init__(
@@ -211,8 +238,11 @@ class TemporalModule(nn.Module):
         patch_size: int = 8,
         ff_mult: int = 4,
         dropout: float = 0.0,
+        chunk: int = 1,
     ):
         super().__init__()
+        if chunk < 1 or pred_len % chunk:
+            raise ValueError(f"chunk must be a positive divisor of pred_len {pred_len}, got {chunk}")
         if grid % patch_size:
             raise ValueError(f"patch_size {patch_size} must divide the grid {grid}")
         if obs_len < 1 or pred_len < 1 or goal_channels < 1:
@@ -221,7 +251,8 @@ class TemporalModule(nn.Module):
             )
         self.obs_len, self.pred_len, self.grid = obs_len, pred_len, grid
         self.goal_channels, self.n_semantic, self.neighbour_len = goal_channels, n_semantic, neighbour_len
-        self.d_model, self.n_heads = d_model, n_heads
+        self.d_model, self.n_heads, self.chunk = d_model, n_heads, chunk
+        self.n_chunks = pred_len // chunk
         self.kv_heads = n_heads if kv_heads is None else kv_heads
         # Proj(Patch(Cat(z_hat, M))) split by linearity into a z_hat part and an M part, so the map
         # part is computed once per agent and shared by all its samples
@@ -243,12 +274,15 @@ class TemporalModule(nn.Module):
         )
         self.type_emb = nn.Embedding(3, d_model)
         self.token = nn.Linear(4, d_model)  # (position, displacement from the previous row)
-        self.step_pos = nn.Parameter(torch.zeros(obs_len + pred_len, d_model))
+        # future tokens of c > 1 positions: (c positions, c displacements); with c = 1 they are
+        # embedded like the observed rows, which keeps one-step checkpoints loadable unchanged
+        self.chunk_token = nn.Linear(4 * chunk, d_model) if chunk > 1 else None
+        self.step_pos = nn.Parameter(torch.zeros(obs_len + self.n_chunks, d_model))
         self.blocks = nn.ModuleList(
             _Block(d_model, n_heads, self.kv_heads, ff_mult, dropout) for _ in range(n_layers)
         )
         self.ln_f = nn.LayerNorm(d_model)
-        self.head = nn.Linear(d_model, 2)
+        self.head = nn.Linear(d_model, 2 * chunk)
         nn.init.normal_(self.patch_pos, std=0.02)
         nn.init.normal_(self.step_pos, std=0.02)
         nn.init.zeros_(self.head.weight)
@@ -302,51 +336,69 @@ class TemporalModule(nn.Module):
         tokens = torch.cat([tokens, social.repeat_interleave(reps, dim=0)], dim=1)
         return Memory(tokens, valid.repeat_interleave(reps, dim=0))
 
-    def _embed(self, pos: torch.Tensor, prev: torch.Tensor, start: int) -> torch.Tensor:
-        t = pos.shape[1]
-        x = self.token(torch.cat([pos, pos - prev], dim=-1))
-        return x + self.step_pos[start : start + t] + self.type_emb.weight[_TYPE_SELF]
+    def _embed_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Tokens (N, obs_len, d) of the observed rows: (position, displacement), position, type."""
+        prev = torch.cat([obs[:, :1], obs[:, :-1]], dim=1)
+        x = self.token(torch.cat([obs, obs - prev], dim=-1))
+        return x + self.step_pos[: self.obs_len] + self.type_emb.weight[_TYPE_SELF]
+
+    def _future_token(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Weight (4c, d) transposed and constant part (n_chunks, d) of the future tokens' embedding.
+
+        A future token's input is its c positions then their c displacements, flattened.
+        """
+        lin = self.token if self.chunk_token is None else self.chunk_token
+        const = lin.bias + self.step_pos[self.obs_len :] + self.type_emb.weight[_TYPE_SELF]
+        return lin.weight.t(), const
+
+    def _to_positions(self, out: torch.Tensor, base: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Head outputs (N, T, d) -> displacements and positions (N, T, c, 2) after ``base`` (N, T, 2)."""
+        delta = self.head(self.ln_f(out)).unflatten(-1, (self.chunk, 2))
+        return delta, base[..., None, :] + delta.cumsum(dim=-2)
 
     def forward(self, obs: torch.Tensor, future: torch.Tensor, memory: Memory) -> torch.Tensor:
-        """Teacher-forced one-step predictions (N, pred_len, 2): each from the true rows before it."""
+        """Teacher-forced predictions (N, pred_len, 2): each token's from the true rows before it."""
         if obs.shape[1] != self.obs_len or future.shape[1] != self.pred_len:
             raise ValueError(
                 f"expected obs (N, {self.obs_len}, 2) and future (N, {self.pred_len}, 2), "
                 f"got {tuple(obs.shape)} and {tuple(future.shape)}"
             )
-        seq = torch.cat([obs, future[:, :-1]], dim=1)
-        prev = torch.cat([seq[:, :1], seq[:, :-1]], dim=1)
-        x = self._embed(seq, prev, 0)
+        n, c = obs.shape[0], self.chunk
+        prev = torch.cat([obs[:, -1:], future[:, :-1]], dim=1)
+        chunks = torch.stack([future, future - prev], dim=2)  # (N, P, 2 [position, displacement], 2)
+        chunks = chunks.view(n, self.n_chunks, c, 2, 2).transpose(2, 3).reshape(n, self.n_chunks, 4 * c)
+        w, const = self._future_token()
+        x = torch.cat([self._embed_obs(obs), chunks[:, :-1] @ w + const[:-1]], dim=1)
         for block in self.blocks:
             x = block(x, block.cross_kv(memory))
-        base = seq[:, self.obs_len - 1 :]
-        return base + self.head(self.ln_f(x[:, self.obs_len - 1 :]))
+        # each chunk continues from the true position before it
+        base = torch.cat([obs[:, -1:], future[:, c - 1 :: c][:, :-1]], dim=1)  # (N, n_chunks, 2)
+        _, pos = self._to_positions(x[:, self.obs_len - 1 :], base)
+        return pos.reshape(n, self.pred_len, 2)
 
     def generate(self, obs: torch.Tensor, memory: Memory) -> torch.Tensor:
-        """Autoregressive future (N, pred_len, 2), each step fed back, with a key/value cache."""
+        """Autoregressive future (N, pred_len, 2), each token's output fed back, with a key/value cache.
+
+        The observed prefix runs as one causal pass; each of the ``n_chunks - 1`` later steps runs
+        the blocks as :class:`_DecodeBlock`, and the head's displacements feed the next token
+        directly (its input is the new positions and those displacements).
+        """
         if obs.shape[1] != self.obs_len:
             raise ValueError(f"expected obs (N, {self.obs_len}, 2), got {tuple(obs.shape)}")
-        n, length = obs.shape[0], self.obs_len + self.pred_len - 1
-        hd = self.d_model // self.n_heads
-        # zero-filled, not empty: masked rows still enter the products (times a zero weight)
-        caches = [
-            (obs.new_zeros(n, self.kv_heads, hd, length), obs.new_zeros(n, self.kv_heads, length, hd))
-            for _ in self.blocks
-        ]
+        n, length = obs.shape[0], self.obs_len + self.n_chunks - 1
         crosses = [block.cross_kv(memory) for block in self.blocks]
-        x = self._embed(obs, torch.cat([obs[:, :1], obs[:, :-1]], dim=1), 0)
-        for block, cross, cache in zip(self.blocks, crosses, caches, strict=True):
-            x = block(x, cross, cache)
-        # biases[i] lets a step at position i see cache rows 0..i
-        biases = torch.full((length, length), _NEG_INF, dtype=obs.dtype, device=obs.device).triu(1)
-        prev = obs[:, -1]
-        pos = prev + self.head(self.ln_f(x[:, -1]))
+        decoders = [_DecodeBlock(b, c, length) for b, c in zip(self.blocks, crosses, strict=True)]
+        x = self._embed_obs(obs)
+        for block, cross, fold in zip(self.blocks, crosses, decoders, strict=True):
+            fold.prefill(x)
+            x = block(x, cross)
+        w, const = self._future_token()
+        delta, pos = self._to_positions(x[:, -1], obs[:, -1])  # (N, c, 2) each
         out = [pos]
-        self_type = self.type_emb.weight[_TYPE_SELF]
         for step in range(self.obs_len, length):
-            x = self.token(torch.cat([pos, pos - prev], dim=-1)) + (self.step_pos[step] + self_type)
-            for block, cross, cache in zip(self.blocks, crosses, caches, strict=True):
-                x = block.step(x, cross, cache, step, biases[step])
-            prev, pos = pos, pos + self.head(self.ln_f(x))
+            x = torch.addmm(const[step - self.obs_len], torch.cat([pos, delta], dim=1).view(n, -1), w)
+            for fold in decoders:
+                x = fold.step(x, step)
+            delta, pos = self._to_positions(x, pos[:, -1])
             out.append(pos)
-        return torch.stack(out, dim=1)
+        return torch.cat(out, dim=1)
