@@ -3,8 +3,10 @@
 Writes ``predictors.json``, ``predictors.md`` and ``predictors_fde.png`` into ``--out``. Rows: the
 baselines (cv, cv-sampled fitted on train, linear) and every Di-Long checkpoint given with
 ``--dilong NAME=PATH`` (default: the shipped long-term one), mean +- std over ``--seeds``; next to
-them the paper's published rows, labelled as quoted. ``--quick`` evaluates one seed on the
-embedded plaza (no data needed), for CI.
+them the paper's published rows, labelled as quoted. ``--dilong NAME=P1,P2,P3`` names one method
+trained with several seeds: its row is the mean over the checkpoints and the std across them
+(each checkpoint scored with ``--seeds`` sampling runs; the record keeps every checkpoint's own
+scores). ``--quick`` evaluates one seed on the embedded plaza (no data needed), for CI.
 
     python -m benchmarks.predictors [--data-root R] [--out benchmarks/results] [--seeds 3] [--quick]
 """
@@ -15,6 +17,8 @@ import argparse
 import os
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
 from dilong_env.tables import format_table
@@ -37,8 +41,33 @@ PAPER_ROWS = {
 BASELINES = ("cv", "cv-sampled", "linear")
 
 
+def pool_checkpoints(results: list[dict]) -> dict:
+    """One record from the results of several checkpoints of a method (training seeds).
+
+    Each metric is the mean of the checkpoints' means and its ``_std`` the standard deviation
+    across them; ``per_checkpoint`` keeps each one's scores (with their sampling std).
+    """
+    from predictors.evaluation import METRICS
+
+    if len(results) == 1:
+        return results[0]
+    pooled = {k: v for k, v in results[0].items() if k not in METRICS and not k.endswith("_std")}
+    pooled["checkpoint"] = [r["checkpoint"] for r in results]
+    pooled["training_seeds"] = len(results)
+    for metric in METRICS:
+        values = np.array([np.nan if r.get(metric) is None else r[metric] for r in results], dtype=np.float64)
+        finite = values[np.isfinite(values)]
+        pooled[metric] = float(finite.mean()) if finite.size else None
+        pooled[f"{metric}_std"] = float(finite.std()) if finite.size else None
+    pooled["per_checkpoint"] = [
+        {"checkpoint": r["checkpoint"], **{k: r.get(k) for m in METRICS for k in (m, f"{m}_std")}}
+        for r in results
+    ]
+    return pooled
+
+
 def run(
-    datasets: list[str], settings: list[str], seeds: int, data_root: str | None, dilong: dict[str, str]
+    datasets: list[str], settings: list[str], seeds: int, data_root: str | None, dilong: dict[str, list[str]]
 ) -> list[dict]:
     """One record per (dataset, setting, method): measured rows, then quoted rows.
 
@@ -57,21 +86,26 @@ def run(
             except DataNotFoundError as exc:
                 print(f"skipping {dataset} {setting}-term: {exc}")
                 continue
-            # (label, predictor name, checkpoint, the predictor when already built)
-            methods = [(m, m, None, None) for m in BASELINES]
-            for label, path in dilong.items() if dataset in ("sdd", "synthetic") else ():
+            # label -> [(predictor name, checkpoint, the predictor when already built)]
+            methods = {m: [(m, None, None)] for m in BASELINES}
+            for label, paths in dilong.items() if dataset in ("sdd", "synthetic") else ():
                 try:
-                    predictor = make_predictor("dilong", checkpoint=path)
+                    built = [(path, make_predictor("dilong", checkpoint=path)) for path in paths]
                 except (FileNotFoundError, ValueError) as exc:
                     print(f"skipping {label}: {exc}")
                     continue
-                if fits_setting(predictor, SETTINGS[setting]):
-                    methods.append((label, "dilong", path, predictor))
-            for label, name, checkpoint, built in methods:
-                cfg = EvalConfig(predictor=name, dataset=dataset, setting=setting, seeds=seeds,
-                                 checkpoint=checkpoint, data_root=data_root)  # fmt: skip
-                r = evaluate(cfg, progress=False, windows=windows, predictor=built)
-                records.append({"method": label, "quoted": False, **r})
+                fits = [fits_setting(predictor, SETTINGS[setting]) for _, predictor in built]
+                if any(fits) and not all(fits):
+                    raise ValueError(f"{label}: its checkpoints {paths} are not all for the same setting")
+                if all(fits):
+                    methods[label] = [("dilong", path, predictor) for path, predictor in built]
+            for label, runs in methods.items():
+                results = []
+                for name, checkpoint, built in runs:
+                    cfg = EvalConfig(predictor=name, dataset=dataset, setting=setting, seeds=seeds,
+                                     checkpoint=checkpoint, data_root=data_root)  # fmt: skip
+                    results.append(evaluate(cfg, progress=False, windows=windows, predictor=built))
+                records.append({"method": label, "quoted": False, **pool_checkpoints(results)})
             for label, ade, fde, nll, mr in PAPER_ROWS.get((dataset, setting), []):
                 quoted = {"ade": ade, "fde": fde, "kde_nll": nll, "miss_rate": mr, "unit": "px"}
                 records.append(
@@ -98,7 +132,11 @@ def markdown(payload: dict) -> str:
     for key in dict.fromkeys((r["dataset"], r["setting"]) for r in records):
         rows = [r for r in records if (r["dataset"], r["setting"]) == key]
         unit = rows[0]["unit"]
-        out.append(f"**{key[0]} {key[1]}-term** (best of 20; {unit}; mean +- std over seeds)\n")
+        pooled = [r["method"] for r in rows if r.get("training_seeds")]
+        across = f"; {', '.join(pooled)}: over training seeds" if pooled else ""
+        out.append(
+            f"**{key[0]} {key[1]}-term** (best of 20; {unit}; mean +- std over sampling seeds{across})\n"
+        )
 
         def cell(r: dict, m: str) -> str:
             v = r.get(m)
@@ -143,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=None,
         metavar="NAME=PATH",
-        help="a Di-Long checkpoint to evaluate (repeatable; default: the shipped one)",
+        help="a Di-Long checkpoint to evaluate, or several comma-separated ones of one method trained "
+        "with different seeds (repeatable; default: the shipped one)",
     )
     parser.add_argument("--quick", action="store_true", help="one seed on the embedded plaza (for CI)")
     parser.add_argument("--quiet", action="store_true", help="accepted for the suite; this script has no bar")
@@ -153,9 +192,12 @@ def main(argv: list[str] | None = None) -> int:
     bad = [item for item in args.dilong or [] if "=" not in item]
     if bad:
         parser.error(f"--dilong expects NAME=PATH, got {bad[0]!r}")
-    dilong = dict(item.split("=", 1) for item in args.dilong) if args.dilong else {}
+    dilong = {}
+    for item in args.dilong or []:
+        label, paths = item.split("=", 1)
+        dilong[label] = [p for p in paths.split(",") if p]
     if args.dilong is None and DEFAULT_CHECKPOINT.is_file():
-        dilong = {"Di-Long cpu (shipped)": str(DEFAULT_CHECKPOINT)}
+        dilong = {"Di-Long cpu (shipped)": [str(DEFAULT_CHECKPOINT)]}
     data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
     if args.quick:
         datasets, settings, seeds = ["synthetic"], ["long"], 1

@@ -58,3 +58,22 @@ def test_ind_in_the_data_root_is_picked_up_and_empty_results_are_an_error(tmp_pa
     assert code == 2 and "nothing to report" in captured.err
     assert "skipping sdd long-term" in captured.out and "skipping ind short-term" in captured.out
     assert not (tmp_path / "out" / "predictors.json").exists()
+
+
+def test_checkpoints_of_one_method_pool_into_mean_and_std_across_them() -> None:
+    where = {"dataset": "sdd", "setting": "long", "unit": "px", "seeds": 3}
+    runs = [
+        {**where, "checkpoint": f"s{i}.pt", "ade": a, "ade_std": 0.5, "fde": f, "fde_std": 1.0,
+         "kde_nll": None, "kde_nll_std": None, "miss_rate": 0.5, "miss_rate_std": 0.0,
+         "ade_m": a / 10, "ade_m_std": 0.05, "fde_m": f / 10, "fde_m_std": 0.1}
+        for i, (a, f) in enumerate([(60.0, 120.0), (70.0, 130.0), (80.0, 150.0)])
+    ]  # fmt: skip
+    pooled = bench.pool_checkpoints(runs)
+    assert pooled["ade"] == 70.0 and abs(pooled["ade_std"] - (200 / 3) ** 0.5) < 1e-9
+    assert abs(pooled["fde"] - 400 / 3) < 1e-9 and pooled["kde_nll"] is None
+    assert pooled["training_seeds"] == 3 and pooled["checkpoint"] == ["s0.pt", "s1.pt", "s2.pt"]
+    assert [r["fde"] for r in pooled["per_checkpoint"]] == [120.0, 130.0, 150.0]
+    assert pooled["per_checkpoint"][0]["fde_std"] == 1.0  # each keeps its sampling spread
+    assert bench.pool_checkpoints(runs[:1]) is runs[0]
+    text = bench.markdown({"records": [{"method": "Di-Long", "quoted": False, **pooled}]})
+    assert "Di-Long: over training seeds" in text and "70.00 +- 8.16" in text
