@@ -194,7 +194,7 @@ def test_sample_waypoints_conditioned_on_goals() -> None:
 
 
 # ------------------------------------------------------------------ temporal module
-@pytest.mark.parametrize("chunk", [1, 3])
+@pytest.mark.parametrize("chunk", [1, 3, 4])  # 4 does not divide the 6 steps: the last chunk is cut
 def test_temporal_module_cache_decoding_matches_teacher_forcing(chunk: int) -> None:
     torch.manual_seed(0)
     tm = TemporalModule(
@@ -229,11 +229,10 @@ def test_chunked_tokens_see_only_earlier_chunks() -> None:
         a, b = tm(obs, fut, mem), tm(obs, moved, mem)
     torch.testing.assert_close(a[:, :3], b[:, :3])  # the first chunk sees only the observed rows
     assert (a[:, 3:] - b[:, 3:]).abs().amax() > 1e-3
-    with pytest.raises(ValueError, match="chunk must be a positive divisor of pred_len 6"):
-        TemporalModule(3, 6, 32, chunk=4)
-    with pytest.raises(ValueError, match="teacher's pred_len - K_a = 15, got 2"):
-        DiLongConfig(chunk=2)
-    assert DiLongConfig(chunk=2, distillation="none").chunk == 2  # no teacher temporal module
+    with pytest.raises(ValueError, match="chunk must be at least 1, got 0"):
+        TemporalModule(3, 6, 32, chunk=0)
+    with pytest.raises(ValueError, match=r"chunk .* must be at least 1"):
+        DiLongConfig(chunk=0)
 
 
 # ------------------------------------------------------------------ model
@@ -252,7 +251,7 @@ def test_config_defaults_and_validation() -> None:
         DiLongConfig(grid=48)
 
 
-@pytest.mark.parametrize("chunk", [1, 3])
+@pytest.mark.parametrize("chunk", [1, 3, 2])  # 2 does not divide the teacher's 3 steps
 def test_student_and_teacher_shapes(chunk: int) -> None:
     cfg = tiny(chunk=chunk)
     net = DiLongNet(cfg)

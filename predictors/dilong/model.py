@@ -123,12 +123,10 @@ class DiLongConfig:
             raise ValueError(f"need obs_len >= 1 and pred_len >= 2, got {self.obs_len}, {self.pred_len}")
         if not 0 <= self.anchor < self.pred_len:
             raise ValueError(f"anchor K_a must be in [0, pred_len = {self.pred_len}), got {self.anchor}")
-        lengths = {"pred_len": self.pred_len}
-        if self.distillation in ("trajectory", "full"):  # the teacher's temporal module is built
-            lengths["the teacher's pred_len - K_a"] = self.pred_len - self.anchor
-        for what, steps in lengths.items():
-            if self.chunk < 1 or steps % self.chunk:
-                raise ValueError(f"chunk must be a positive divisor of {what} = {steps}, got {self.chunk}")
+        if self.chunk < 1:
+            raise ValueError(
+                f"chunk (future positions per temporal token) must be at least 1, got {self.chunk}"
+            )
         if self.distillation not in _DISTILLATIONS:
             raise ValueError(f"distillation must be one of {_DISTILLATIONS}, got {self.distillation!r}")
         multiple = 2 ** len(self.unet_encoder)

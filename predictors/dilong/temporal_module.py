@@ -218,9 +218,10 @@ class TemporalModule(nn.Module):
 
     ``chunk`` future positions share one token (default 1: one token per step, GPT-style). With
     ``chunk = c`` each future token embeds c consecutive positions and their displacements, and
-    each output predicts the next c displacements at once, so decoding takes ``pred_len / c``
+    each output predicts the next c displacements at once, so decoding takes ``ceil(pred_len / c)``
     steps instead of ``pred_len``: the decode's cost is per step (a chain of small ops), and the
-    observed rows stay one token each.
+    observed rows stay one token each. When c does not divide ``pred_len`` the last token's chunk
+    runs past the horizon and its extra positions are dropped (only the last chunk is never fed back).
     """
 
     def __init__(
@@ -241,8 +242,8 @@ class TemporalModule(nn.Module):
         chunk: int = 1,
     ):
         super().__init__()
-        if chunk < 1 or pred_len % chunk:
-            raise ValueError(f"chunk must be a positive divisor of pred_len {pred_len}, got {chunk}")
+        if chunk < 1:
+            raise ValueError(f"chunk must be at least 1, got {chunk}")
         if grid % patch_size:
             raise ValueError(f"patch_size {patch_size} must divide the grid {grid}")
         if obs_len < 1 or pred_len < 1 or goal_channels < 1:
@@ -252,7 +253,7 @@ class TemporalModule(nn.Module):
         self.obs_len, self.pred_len, self.grid = obs_len, pred_len, grid
         self.goal_channels, self.n_semantic, self.neighbour_len = goal_channels, n_semantic, neighbour_len
         self.d_model, self.n_heads, self.chunk = d_model, n_heads, chunk
-        self.n_chunks = pred_len // chunk
+        self.n_chunks = -(-pred_len // chunk)
         self.kv_heads = n_heads if kv_heads is None else kv_heads
         # Proj(Patch(Cat(z_hat, M))) split by linearity into a z_hat part and an M part, so the map
         # part is computed once per agent and shared by all its samples
@@ -363,18 +364,19 @@ class TemporalModule(nn.Module):
                 f"expected obs (N, {self.obs_len}, 2) and future (N, {self.pred_len}, 2), "
                 f"got {tuple(obs.shape)} and {tuple(future.shape)}"
             )
-        n, c = obs.shape[0], self.chunk
-        prev = torch.cat([obs[:, -1:], future[:, :-1]], dim=1)
-        chunks = torch.stack([future, future - prev], dim=2)  # (N, P, 2 [position, displacement], 2)
-        chunks = chunks.view(n, self.n_chunks, c, 2, 2).transpose(2, 3).reshape(n, self.n_chunks, 4 * c)
+        n, c, k = obs.shape[0], self.chunk, self.n_chunks
+        fed = future[:, : (k - 1) * c]  # every chunk but the last is fed back (only the last may be partial)
+        prev = torch.cat([obs[:, -1:], fed], dim=1)[:, :-1]
+        chunks = torch.stack([fed, fed - prev], dim=2)  # (N, (k-1) c, 2 [position, displacement], 2)
+        chunks = chunks.view(n, k - 1, c, 2, 2).transpose(2, 3).reshape(n, k - 1, 4 * c)
         w, const = self._future_token()
-        x = torch.cat([self._embed_obs(obs), chunks[:, :-1] @ w + const[:-1]], dim=1)
+        x = torch.cat([self._embed_obs(obs), chunks @ w + const[:-1]], dim=1)
         for block in self.blocks:
             x = block(x, block.cross_kv(memory))
         # each chunk continues from the true position before it
-        base = torch.cat([obs[:, -1:], future[:, c - 1 :: c][:, :-1]], dim=1)  # (N, n_chunks, 2)
+        base = torch.cat([obs[:, -1:], fed[:, c - 1 :: c]], dim=1)  # (N, k, 2)
         _, pos = self._to_positions(x[:, self.obs_len - 1 :], base)
-        return pos.reshape(n, self.pred_len, 2)
+        return pos.reshape(n, k * c, 2)[:, : self.pred_len]
 
     def generate(self, obs: torch.Tensor, memory: Memory) -> torch.Tensor:
         """Autoregressive future (N, pred_len, 2), each token's output fed back, with a key/value cache.
@@ -401,4 +403,4 @@ class TemporalModule(nn.Module):
                 x = fold.step(x, step)
             delta, pos = self._to_positions(x, pos[:, -1])
             out.append(pos)
-        return torch.cat(out, dim=1)
+        return torch.cat(out, dim=1)[:, : self.pred_len]
