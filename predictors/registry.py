@@ -58,10 +58,9 @@ def make_predictor(name: str, setting: ForecastSetting | None = None, **kwargs: 
     if name == "dilong" and name not in _FACTORIES:
         _load_dilong()
     if name not in _FACTORIES:
-        raise ValueError(
-            f"unknown predictor {name!r}; available: {', '.join(available_predictors())} "
-            f"(and 'dilong' once {DILONG_SERVING_MODULE} exists)"
-        )
+        # 'dilong' is requestable before its lazy import has registered it
+        names = sorted({*available_predictors(), "dilong"})
+        raise ValueError(f"unknown predictor {name!r}; available: {', '.join(names)}")
     if setting is not None:
         clash = sorted({"fps", "obs_len", "pred_len"} & set(kwargs))
         if clash:

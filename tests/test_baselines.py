@@ -273,9 +273,12 @@ def test_available_predictors() -> None:
 
 
 def test_unknown_name_lists_available() -> None:
-    with pytest.raises(
-        ValueError, match="unknown predictor 'nope'; available: cv, cv-sampled, linear, oracle"
-    ):
+    # the same list whether or not dilong's lazy import has run (the test order must not matter)
+    expected = "unknown predictor 'nope'; available: cv, cv-sampled, dilong, linear, oracle$"
+    with pytest.raises(ValueError, match=expected):
+        make_predictor("nope")
+    make_predictor("dilong")  # registers it
+    with pytest.raises(ValueError, match=expected):
         make_predictor("nope")
 
 
