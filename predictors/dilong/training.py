@@ -96,6 +96,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "patch_size": 8,
             "ttst_draws": 1000,
             "kmeans_iters": 5,
+            # three future positions a token: a third of the decode steps (see the README's trade-off)
+            "chunk": 3,
         },
     },
     "paper": {
