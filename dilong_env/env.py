@@ -155,7 +155,9 @@ class DiLongCrowdEnv(gym.Env):
             identity = {
                 "scene": scene_id,
                 "files": [str(p) for p in catalog.scene_input_files(scene_id, cfg["data_root"])],
-                "predictor_id": predictor_identity(cfg["predictor"], cfg["predictor_kwargs"]),
+                "predictor_id": predictor_identity(
+                    cfg["predictor"], cfg["predictor_kwargs"], getattr(self.predictor, "cache_identity", None)
+                ),
             }
             context = None
             if getattr(self.predictor, "needs_context", False):

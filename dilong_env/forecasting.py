@@ -212,9 +212,16 @@ class ForecastProvider:
         return grid
 
 
-def predictor_identity(name: str, kwargs: dict) -> str:
-    """A stable id of a predictor's settings for cache keys (checkpoint files by content hash)."""
+def predictor_identity(name: str, kwargs: dict, weights: str | None = None) -> str:
+    """A stable id of a predictor's settings for cache keys (checkpoint files by content hash).
+
+    ``weights`` is the built predictor's own ``cache_identity`` when it has one (Di-Long: its
+    checkpoint's hash, including the shipped default that no kwarg names), so forecasts cached
+    with other weights are never served.
+    """
     parts = {"name": name}
+    if weights is not None:
+        parts["weights"] = weights
     for key, value in sorted(kwargs.items()):
         if key == "checkpoint" and value and Path(value).is_file():
             parts[key] = hashlib.sha256(Path(value).read_bytes()).hexdigest()[:16]

@@ -186,7 +186,12 @@ class Forecast:
 
 @runtime_checkable
 class Predictor(Protocol):
-    """A batched trajectory forecaster (metres, seconds); randomness only from ``generator``."""
+    """A batched trajectory forecaster (metres, seconds); randomness only from ``generator``.
+
+    Optional: a predictor whose forecasts depend on more than its name and constructor arguments
+    (learned weights) exposes ``cache_identity: str``, which changes with them; the env's forecast
+    cache keys on it.
+    """
 
     @property
     def name(self) -> str: ...

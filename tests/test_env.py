@@ -347,3 +347,23 @@ def test_replace_episodes_follow_an_episode_config_change() -> None:
     longer = env.replace_episodes(scene)
     assert 0 < len(longer) < len(every)
     assert {e.replaced_agent for e in longer} < {e.replaced_agent for e in every}
+
+
+def test_forecast_cache_keys_on_the_predictors_weights(tmp_path: Path) -> None:
+    """New weights behind the same predictor name (a replaced shipped checkpoint) get new forecasts."""
+    from predictors.baselines import ConstantVelocity
+    from predictors.registry import register_predictor
+
+    class Weighted(ConstantVelocity):
+        cache_identity = "weights-1"
+
+    register_predictor("test-weighted", Weighted, overwrite=True)
+    cfg = {"predictor": "test-weighted", "forecast": {"cache_dir": str(tmp_path)}}
+    DiLongCrowdEnv(config=cfg).reset(seed=0)
+    first = set(tmp_path.glob("forecasts-*"))
+    assert len(first) == 1
+    DiLongCrowdEnv(config=cfg).reset(seed=0)
+    assert set(tmp_path.glob("forecasts-*")) == first  # same weights: the cache is reused
+    Weighted.cache_identity = "weights-2"
+    DiLongCrowdEnv(config=cfg).reset(seed=0)
+    assert len(set(tmp_path.glob("forecasts-*"))) == 2

@@ -13,6 +13,7 @@ Positions beyond the crop are clamped to its border by the heatmap encoder (docu
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,8 @@ class DiLongPredictor:
         self.net, self.spec, self.train_config = build_model(payload)
         self.net.eval()
         self.checkpoint = str(path)
+        #: what forecast caches key on: the weights' content, whichever file they came from
+        self.cache_identity = "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()[:16]
         self._fps = float(payload["fps"])
         cfg = self.net.config
         self._obs_len, self._pred_len = int(cfg.obs_len), int(cfg.pred_len)
