@@ -2,8 +2,9 @@
 
 Coordinates here are *normalised*: crop cells relative to the agent's current position (the
 crop centre), divided by a scale (the caller, :class:`~predictors.dilong.model.DiLongNet`, uses
-half the crop side). The token sequence is the observed positions followed by the future ones;
-causal self-attention runs over it, and every block cross-attends to a memory of
+half the crop side). The token sequence is the observed positions followed by the future ones
+(one token per future step, or ``chunk`` consecutive future positions per token); causal
+self-attention runs over it, and every block cross-attends to a memory of
 
 - map tokens ``Proj(Patch(Cat(z_hat, M)))``: ViT patches of the re-encoded goal/waypoint
   heatmaps ``z_hat`` and the semantic crop ``M``, a learned embedding per patch position;
@@ -18,8 +19,9 @@ Agent awareness (AgentFormer's point that attention must know whose token it see
 token-type embeddings: the agent's own tokens, neighbour tokens and map tokens each add their
 own learned type vector.
 
-Each output predicts the *displacement* to the next position (a residual added to the previous
-position, with a zero-initialised head so an untrained model stands still), which trains better
+Each output predicts the *displacement* to the next position (to each of the next ``chunk``; a
+residual added to the previous position, with a zero-initialised head so an untrained model
+stands still), which trains better
 than absolute positions. Training runs one teacher-forced pass with a causal mask
 (:meth:`TemporalModule.forward`); inference decodes autoregressively with a preallocated
 key/value cache and cross-attention keys/values computed once (:meth:`TemporalModule.generate`).
