@@ -18,8 +18,6 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
 from dilong_env.tables import format_table
 
@@ -47,18 +45,14 @@ def pool_checkpoints(results: list[dict]) -> dict:
     Each metric is the mean of the checkpoints' means and its ``_std`` the standard deviation
     across them; ``per_checkpoint`` keeps each one's scores (with their sampling std).
     """
-    from predictors.evaluation import METRICS
+    from predictors.evaluation import METRICS, mean_and_std
 
     if len(results) == 1:
         return results[0]
     pooled = {k: v for k, v in results[0].items() if k not in METRICS and not k.endswith("_std")}
     pooled["checkpoint"] = [r["checkpoint"] for r in results]
     pooled["training_seeds"] = len(results)
-    for metric in METRICS:
-        values = np.array([np.nan if r.get(metric) is None else r[metric] for r in results], dtype=np.float64)
-        finite = values[np.isfinite(values)]
-        pooled[metric] = float(finite.mean()) if finite.size else None
-        pooled[f"{metric}_std"] = float(finite.std()) if finite.size else None
+    pooled.update(mean_and_std(results))
     pooled["per_checkpoint"] = [
         {"checkpoint": r["checkpoint"], **{k: r.get(k) for m in METRICS for k in (m, f"{m}_std")}}
         for r in results

@@ -215,9 +215,18 @@ def evaluate(
         "checkpoint": config.checkpoint,
         **setup,
     }
+    return {**result, **mean_and_std(per_seed)}
+
+
+def mean_and_std(runs: list[dict]) -> dict:
+    """``metric`` and ``metric_std`` of every metric in :data:`METRICS` over runs (dicts of scores).
+
+    Missing (None) and non-finite values are left out; a metric with none left is None.
+    """
+    out: dict = {}
     for metric in METRICS:
-        values = np.array([s[metric] for s in per_seed], dtype=np.float64)
+        values = np.array([np.nan if r.get(metric) is None else r[metric] for r in runs], dtype=np.float64)
         finite = values[np.isfinite(values)]
-        result[metric] = float(finite.mean()) if finite.size else None
-        result[f"{metric}_std"] = float(finite.std()) if finite.size else None
-    return result
+        out[metric] = float(finite.mean()) if finite.size else None
+        out[f"{metric}_std"] = float(finite.std()) if finite.size else None
+    return out
