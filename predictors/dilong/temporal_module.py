@@ -135,15 +135,21 @@ class _Block(nn.Module):
         return bias.repeat(self.r, 1)  # rows ordered (head in group, step)
 
     def forward(
-        self, x: torch.Tensor, cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
+        self,
+        x: torch.Tensor,
+        cross: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None],
+        cache: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """A whole sequence x (N, T, d), causally."""
+        """A whole sequence x (N, T, d), causally; fills ``cache`` (keys, values) rows 0..T-1 if given."""
         p = self.p if self.training else 0.0
         t = x.shape[1]
         qkv = self.qkv(self.ln1(x))
         d = self.h * self.hd
         q = self._queries(qkv[..., :d])
         kt, v = self._kv(qkv[..., d:])
+        if cache is not None:
+            cache[0][..., :t] = kt
+            cache[1][:, :, :t] = v
         a = _attend(q, kt, v, self._causal(t, x.device, x.dtype) if t > 1 else None, p)
         x = x + self.drop(self.out1(self._merge(a, t)))
         return self._cross_mlp(x, cross, p)
@@ -175,22 +181,16 @@ class _DecodeBlock:
     ):
         n = cross[0].shape[0]
         g, hd, d = block.g, block.hd, block.h * block.hd
-        self.block, self.cross, self.d = block, cross, d
+        self.block, self.cross = block, cross
         scale = torch.ones_like(block.qkv.bias)
         scale[:d] = hd**-0.5
         self.w_qkv = (block.qkv.weight * scale[:, None]).t().contiguous()
         self.b_qkv = block.qkv.bias * scale
         self.w_q2 = (block.q2.weight * hd**-0.5).t().contiguous()
         self.b_q2 = block.q2.bias * hd**-0.5
+        # rows 0..T-1 come from the observed prefix (the block's forward, given these as its cache)
         self.keys = block.qkv.weight.new_empty(n, g, hd, length)  # transposed, like the memory's
         self.values = block.qkv.weight.new_empty(n, g, length, hd)
-
-    def prefill(self, x_in: torch.Tensor) -> None:
-        """Cache rows 0..T-1 from the block's input x_in (N, T, d) of the observed tokens."""
-        t = x_in.shape[1]
-        kt, v = self.block._kv(self.block.qkv(self.block.ln1(x_in))[..., self.d :])
-        self.keys[..., :t] = kt
-        self.values[:, :, :t] = v
 
     def step(self, x: torch.Tensor, pos: int) -> torch.Tensor:
         """One token x (N, d) at sequence position ``pos``."""
@@ -394,8 +394,7 @@ class TemporalModule(nn.Module):
         decoders = [_DecodeBlock(b, c, length) for b, c in zip(self.blocks, crosses, strict=True)]
         x = self._embed_obs(obs)
         for block, cross, fold in zip(self.blocks, crosses, decoders, strict=True):
-            fold.prefill(x)
-            x = block(x, cross)
+            x = block(x, cross, (fold.keys, fold.values))
         w, const = self._future_token()
         delta, pos = self._to_positions(x[:, -1], obs[:, -1])  # (N, c, 2) each
         out = [pos]
