@@ -103,6 +103,10 @@ class TrainConfig:
     bc_steps: int = 10_000
     bc_rounds: int = 0
     bc_epochs: int = 60
+    # residual RL (agents.residual): the planner whose action the policy corrects (None = the policy
+    # acts alone) and the residual's scale in [-1, 1] action units
+    residual: str | None = None
+    residual_scale: float = 1.0
     learning_rate: float = 3e-4
     gamma: float = 0.99
     n_steps: int = 512  # PPO: rollout length per env
@@ -131,6 +135,15 @@ class TrainConfig:
             raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {self.start_method!r}")
         if self.bc_teacher is not None and self.bc_teacher not in POLICIES:
             raise ValueError(f"bc_teacher must be None or one of {sorted(POLICIES)}, got {self.bc_teacher!r}")
+        if self.residual is not None and self.residual not in POLICIES:
+            raise ValueError(f"residual must be None or one of {sorted(POLICIES)}, got {self.residual!r}")
+        if not self.residual_scale > 0:
+            raise ValueError(f"residual_scale must be positive, got {self.residual_scale!r}")
+        if self.residual is not None and self.bc_teacher is not None:
+            raise ValueError(
+                "bc_teacher and residual cannot be combined: imitation fits the policy's action, a "
+                "residual policy's action is a correction to its planner"
+            )
         counts = ("n_envs", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs")
         if self.bc_rounds < 0:
             raise ValueError(f"bc_rounds must be at least 0, got {self.bc_rounds}")
@@ -291,19 +304,35 @@ def make_vec_env(
     n_envs: int = 1,
     start_method: str = "forkserver",
     episodes: list[Episode] | None = None,
+    residual: str | None = None,
+    residual_scale: float = 1.0,
 ) -> VecEnv:
-    """``VecMonitor`` over ``n_envs`` copies of the env (subprocesses when n_envs > 1)."""
-    if episodes is None:
+    """``VecMonitor`` over ``n_envs`` copies of the env (subprocesses when n_envs > 1).
+
+    ``episodes`` replays a manifest in order (`ManifestEpisodes`); ``residual`` names the planner
+    whose action the policy's action corrects (`agents.residual.ResidualAction`).
+    """
+    if episodes is None and residual is None:
         # gym.make by reference keeps the worker's pickle small and free of this module
         fns = [functools.partial(gym.make, ENV_NAME, config=env_config) for _ in range(n_envs)]
     else:
-        fns = [functools.partial(_manifest_env, env_config, episodes) for _ in range(n_envs)]
+        make = functools.partial(_wrapped_env, env_config, episodes, residual, residual_scale)
+        fns = [make] * n_envs
     venv = SubprocVecEnv(fns, start_method=start_method) if n_envs > 1 else DummyVecEnv(fns)
     return VecMonitor(VecSuccessInfo(venv))
 
 
-def _manifest_env(env_config: dict[str, Any], episodes: list[Episode]) -> gym.Env:
-    return ManifestEpisodes(gym.make(ENV_NAME, config=env_config), episodes)
+def _wrapped_env(
+    env_config: dict[str, Any], episodes: list[Episode] | None, residual: str | None, residual_scale: float
+) -> gym.Env:
+    env = gym.make(ENV_NAME, config=env_config)
+    if episodes is not None:
+        env = ManifestEpisodes(env, episodes)
+    if residual is not None:
+        from agents.residual import ResidualAction
+
+        env = ResidualAction(env, residual, residual_scale)
+    return env
 
 
 # --------------------------------------------------------------------------- callbacks
@@ -440,8 +469,9 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
             # small nets and batch-1 inference: more threads only add sync cost, and on a shared or
             # oversubscribed CPU spinning OpenMP threads cut throughput severalfold
             th.set_num_threads(config.torch_threads)
-        env = make_vec_env(env_config, config.n_envs, config.start_method)
-        eval_env = make_vec_env(eval_env_config, 1, episodes=episodes)
+        residual = {"residual": config.residual, "residual_scale": config.residual_scale}
+        env = make_vec_env(env_config, config.n_envs, config.start_method, **residual)
+        eval_env = make_vec_env(eval_env_config, 1, episodes=episodes, **residual)
         eval_env.seed(config.eval_seed)
         model = build_model(config, env)
         model.set_logger(configure(str(out / "logs"), formats))
@@ -582,20 +612,37 @@ def load_policy(path: str | Path, device: str = "auto") -> BaseAlgorithm:
 class SB3Policy:
     """Adapter that runs an SB3 model through the planners' evaluator (``reset(env)``, ``act(obs, env)``)."""
 
-    def __init__(self, model: BaseAlgorithm, name: str = "sb3", deterministic: bool = True):
+    def __init__(
+        self,
+        model: BaseAlgorithm,
+        name: str = "sb3",
+        deterministic: bool = True,
+        residual: str | None = None,
+        residual_scale: float = 1.0,
+    ):
+        from agents.residual import ResidualController
+
         self.model = model
         self.name = name
         self.deterministic = deterministic
         self.keys = list(model.observation_space.spaces)
+        # a residual policy's output is a correction to this planner's action (agents.residual)
+        self.residual = None if residual is None else ResidualController(residual, residual_scale)
 
     @classmethod
     def from_path(cls, path: str | Path, name: str | None = None, device: str = "auto") -> SB3Policy:
         """Load a run folder or .zip; the name defaults to ``<algo>-<forecast>`` of its run."""
         model_path = _model_path(path)
+        run = _run_config(model_path)
+        config = run["config"] if run else {}
         if name is None:
-            run = _run_config(model_path)
-            name = f"{run['config']['algo']}-{run['config']['forecast']}" if run else model_path.stem
-        return cls(load_policy(model_path, device=device), name=name)
+            name = f"{config['algo']}-{config['forecast']}" if run else model_path.stem
+        return cls(
+            load_policy(model_path, device=device),
+            name=name,
+            residual=config.get("residual"),
+            residual_scale=config.get("residual_scale", 1.0),
+        )
 
     def reset(self, env: gym.Env) -> None:
         """Check that ``env`` gives the observation keys and shapes the model was trained on."""
@@ -607,8 +654,12 @@ class SB3Policy:
             expected = {k: self.model.observation_space[k].shape for k in wrong}
             given = {k: space[k].shape for k in space}
             raise ValueError(f"policy {self.name!r} expects observation shapes {expected}; env gives {given}")
+        if self.residual is not None:
+            self.residual.reset(env)
 
     def act(self, obs: dict[str, np.ndarray], env: gym.Env | None = None) -> np.ndarray:
         """The model's action for one observation (keys the model lacks, e.g. forecasts, are dropped)."""
         action, _ = self.model.predict({k: obs[k] for k in self.keys}, deterministic=self.deterministic)
+        if self.residual is not None:
+            return self.residual.action(obs, action)
         return np.asarray(action, np.float32)

@@ -240,6 +240,8 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
         "out": str(args.out) if args.out else None,
         "data_root": args.data_root,
         "env_config": _json_arg(args.env_config, "--env-config"),
+        "residual": args.residual,
+        "residual_scale": args.residual_scale,
     }
     overrides = _json_arg(args.overrides, "--overrides")
     clash = sorted(set(overrides) & set(fields))
@@ -443,6 +445,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=1, help="SubprocVecEnv workers (1: DummyVecEnv)")
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--residual",
+        choices=["goal", "social-force", "forecast-mpc"],
+        default=None,
+        help="learn a correction to this planner's action instead of the whole action (residual RL)",
+    )
+    p.add_argument(
+        "--residual-scale", type=float, default=1.0, help="the correction's scale, in [-1, 1] action units"
+    )
     p.add_argument(
         "--out", type=Path, default=None, help="run folder (default: runs/<algo>-<forecast>-seed<S>)"
     )

@@ -74,3 +74,6 @@ def test_agent_train_overrides_are_checked(tmp_path: Path, capsys) -> None:
     assert "may not set ['seed']: use their own flags" in capsys.readouterr().err
     assert main(["agent", "train", "--out", out, "--overrides", "[1", "--quiet"]) == 2
     assert "--overrides must be a JSON object" in capsys.readouterr().err
+    residual = ["--residual", "goal", "--residual-scale", "0"]
+    assert main(["agent", "train", "--out", out, *residual, "--quiet"]) == 2
+    assert "residual_scale must be positive, got 0.0" in capsys.readouterr().err
