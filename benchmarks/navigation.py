@@ -11,8 +11,9 @@ share, each with a 95 % percentile-bootstrap interval over episodes (`agents.eva
 
 "Value of prediction": paired per-episode differences of success and collision between two rows
 on the same episodes (forecast-MPC dilong - cv, oracle - cv, oracle - dilong, cv - none, cv -
-goal; trained policies of one algorithm dilong - cv, cv - none, dilong - none), the mean with a
-paired bootstrap 95 % interval (episodes resampled, both rows together).
+goal; trained policies of one algorithm, and of one residual planner if any, dilong - cv, cv -
+none, dilong - none), the mean with a paired bootstrap 95 % interval (episodes resampled, both
+rows together).
 
 Forecast-MPC with forecast "none" sees the kinematics observation only: the planner then
 extrapolates every agent at its observed velocity, so that row is the "no prediction beyond
@@ -83,6 +84,7 @@ class Row:
     algo: str | None = None  # trained: ppo / sac
     total_steps: int | None = None  # trained: its training budget
     checkpoint: str | None = None  # trained with dilong: the checkpoint its run used, if it named one
+    residual: str | None = None  # trained as a residual on this planner (agents.residual)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if v is not None}
@@ -110,7 +112,10 @@ def trained_row(label: str, path: str) -> Row:
     if run["forecast"] not in FORECASTS:
         raise ValueError(f"{path}: unknown forecast {run['forecast']!r} in its run config")
     checkpoint = (run.get("env_config") or {}).get("predictor_kwargs", {}).get("checkpoint")
-    return Row(label, label, run["forecast"], str(path), run.get("algo"), run.get("total_steps"), checkpoint)
+    return Row(
+        label, label, run["forecast"], str(path), run.get("algo"), run.get("total_steps"), checkpoint,
+        run.get("residual"),
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- statistics
@@ -155,7 +160,8 @@ def delta_pairs(rows: Sequence[Row]) -> list[tuple[str, Row, Row]]:
     for fa, fb in TRAINED_DELTAS:
         for ra in trained:
             for rb in trained:
-                if ra.forecast == fa and rb.forecast == fb and ra.algo == rb.algo:
+                same_method = ra.algo == rb.algo and ra.residual == rb.residual
+                if ra.forecast == fa and rb.forecast == fb and same_method:
                     out.append((f"{ra.label} ({fa}) - {rb.label} ({fb})", ra, rb))
     return out
 
@@ -242,7 +248,10 @@ def _ci(rec: dict, key: str, fmt: str = "{:.2f}") -> str:
 
 def _agent(rec: dict) -> str:
     """The agent column: the planner, or a trained policy's label with its algorithm."""
-    return rec["agent"] + (f" ({rec['algo']})" if rec.get("algo") else "")
+    if not rec.get("algo"):
+        return rec["agent"]
+    residual = f", residual on {rec['residual']}" if rec.get("residual") else ""
+    return f"{rec['agent']} ({rec['algo']}{residual})"
 
 
 def summary_line(rec: dict) -> str:

@@ -55,6 +55,8 @@ def test_delta_pairs_cover_planners_and_trained_policies() -> None:
         Row("ppo-cv", "ppo-cv", "cv", "b.zip", "ppo", 1000),
         Row("ppo-dilong", "ppo-dilong", "dilong", "c.zip", "ppo", 1000),
         Row("sac-cv", "sac-cv", "cv", "d.zip", "sac", 1000),
+        Row("res-none", "res-none", "none", "e.zip", "ppo", 1000, residual="goal"),
+        Row("res-dilong", "res-dilong", "dilong", "f.zip", "ppo", 1000, residual="goal"),
     ]
     names = [name for name, _, _ in delta_pairs(rows)]
     assert "forecast-mpc+dilong - forecast-mpc+cv" in names
@@ -62,6 +64,9 @@ def test_delta_pairs_cover_planners_and_trained_policies() -> None:
     assert "forecast-mpc+cv - forecast-mpc+none" in names
     assert "ppo-dilong (dilong) - ppo-cv (cv)" in names and "ppo-cv (cv) - ppo-none (none)" in names
     assert not any("sac-cv" in n for n in names)  # no other sac policy to pair with
+    # residual policies pair with residual policies on the same planner only
+    assert "res-dilong (dilong) - res-none (none)" in names
+    assert not any("res-" in n and "ppo-" in n for n in names)
     per_episode = {"forecast-mpc+cv": episodes([1, 0], [0, 1]), "goal": episodes([0, 0], [1, 1])}
     deltas = compute_deltas("plaza-5", rows, per_episode)
     assert [d["comparison"] for d in deltas] == ["forecast-mpc+cv - goal"]  # the others did not run
