@@ -597,10 +597,10 @@ def trained_run_config(path: str | Path) -> dict[str, Any] | None:
 
 
 def trained_env_overrides(path: str | Path) -> dict[str, Any]:
-    """The observation and action overrides a trained model's run used (so eval envs match it)."""
+    """The observation, action and guidance overrides a trained model's run used (so eval envs match it)."""
     run = _run_config(_model_path(path)) or {}
     trained = run.get("config", {}).get("env_config", {})
-    return {k: v for k, v in trained.items() if k in ("observation", "action")}
+    return {k: v for k, v in trained.items() if k in ("observation", "action", "guidance")}
 
 
 def load_policy(path: str | Path, device: str = "auto") -> BaseAlgorithm:

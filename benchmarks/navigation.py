@@ -85,6 +85,7 @@ class Row:
     total_steps: int | None = None  # trained: its training budget
     checkpoint: str | None = None  # trained with dilong: the checkpoint its run used, if it named one
     residual: str | None = None  # trained as a residual on this planner (agents.residual)
+    guidance: str | None = None  # trained: the env guidance it saw, the only one it runs under
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if v is not None}
@@ -114,7 +115,7 @@ def trained_row(label: str, path: str) -> Row:
     checkpoint = (run.get("env_config") or {}).get("predictor_kwargs", {}).get("checkpoint")
     return Row(
         label, label, run["forecast"], str(path), run.get("algo"), run.get("total_steps"), checkpoint,
-        run.get("residual"),
+        run.get("residual"), (run.get("env_config") or {}).get("guidance", {}).get("type", "direct"),
     )  # fmt: skip
 
 
@@ -216,6 +217,7 @@ def run_row(
     seed: int,
     mode: str = "replay",
     checkpoint: str | None = None,
+    guidance: str = "direct",
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Aggregate and per-episode records of one row on ``episodes`` (the `dilong agent eval` path)."""
     from agents.evaluation import aggregate, eval_env_config, run_episodes
@@ -227,6 +229,7 @@ def run_row(
         data_root=data_root,
         mode=mode,
         checkpoint=(row.checkpoint or checkpoint) if row.forecast == "dilong" else None,
+        overrides={"guidance": {"type": guidance}},
         trained_policy=row.path,
     )
     policy = _policy(row)
@@ -279,8 +282,14 @@ def run(
     mode: str = "replay",
     checkpoint: str | None = None,
     progress: bool = True,
+    guidances: Sequence[str] = ("direct",),
 ) -> dict[str, Any]:
-    """Run every row on every manifest; the payload's ``records``, ``deltas``, ``data`` and ``notes``."""
+    """Run every row on every manifest; the payload's ``records``, ``deltas``, ``data`` and ``notes``.
+
+    Each guidance (``direct``, ``path``: `dilong_env.guidance`) runs the manifests again; results
+    under path guidance are labelled ``<manifest> (path guidance)``. A trained policy runs only
+    under the guidance it was trained with.
+    """
     from tqdm.auto import tqdm
 
     from agents.evaluation import resolve_manifest
@@ -297,20 +306,21 @@ def run(
             continue
         plan.append((name, episodes))
     records: list[dict[str, Any]] = []
-    per_episode: dict[str, dict[str, list[dict]]] = {name: {} for name, _ in plan}
-    pairs = [(name, eps, row) for name, eps in plan for row in rows]
+    blocks = [(g, manifest_label(name, g), eps) for g in guidances for name, eps in plan]
+    per_episode: dict[str, dict[str, list[dict]]] = {label: {} for _, label, _ in blocks}
+    pairs = [(g, label, eps, row) for g, label, eps in blocks for row in rows if row.guidance in (None, g)]
     bar = tqdm(pairs, desc="navigation", unit="row", disable=not progress)
-    for name, episodes, row in bar:
+    for guidance, name, episodes, row in bar:
         bar.set_postfix_str(f"{name} {row.label}")
         t0 = time.perf_counter()
         try:
-            agg, eps = run_row(row, episodes, data_root, seed, mode, checkpoint)
+            agg, eps = run_row(row, episodes, data_root, seed, mode, checkpoint, guidance)
         except (FileNotFoundError, ValueError, RuntimeError) as exc:
             notes.append(f"{name}: {row.label} left out ({exc})")
             tqdm.write(f"note: {notes[-1]}")
             continue
         per_episode[name][row.label] = eps
-        rec = {"manifest": name, **row.to_dict(), "n_episodes": agg["n_episodes"]}
+        rec = {"manifest": name, **row.to_dict(), "guidance": guidance, "n_episodes": agg["n_episodes"]}
         for key in METRICS:
             rec[key], rec[f"{key}_ci"] = agg.get(key), agg.get(f"{key}_ci")
         rec["seconds"] = round(time.perf_counter() - t0, 2)
@@ -318,12 +328,17 @@ def run(
         records.append(rec)
         tqdm.write(summary_line(rec))
     bar.close()
-    deltas = [d for name, _ in plan for d in compute_deltas(name, rows, per_episode[name], seed)]
+    deltas = [d for _, name, _ in blocks for d in compute_deltas(name, rows, per_episode[name], seed)]
     parts = [f"{n}: {len(eps)} episodes of {', '.join(sorted({e.scene for e in eps}))}" for n, eps in plan]
     data = "; ".join(parts) + f" ({mode} mode, episode i reset with seed {seed} + i)"
     if not plan:
         data = "no manifest ran"
     return {"records": records, "deltas": deltas, "data": data, "notes": notes}
+
+
+def manifest_label(name: str, guidance: str) -> str:
+    """A manifest's name in the results: ``sdd-test``, or ``sdd-test (path guidance)``."""
+    return name if guidance == "direct" else f"{name} ({guidance} guidance)"
 
 
 # --------------------------------------------------------------------------- reporting
@@ -442,6 +457,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--checkpoint", default=None, help="Di-Long checkpoint (default: the shipped one)")
     parser.add_argument("--mode", choices=["replay", "reactive"], default="replay")
+    parser.add_argument("--guidance", nargs="+", choices=["direct", "path"], default=["direct"],
+                        help="what the observation's goal is: the goal (direct) or a waypoint on the "
+                             "shortest free path (path); each given runs the manifests again")  # fmt: skip
     parser.add_argument(
         "--no-progress", "--quiet", dest="no_progress", action="store_true", help="no progress bar"
     )
@@ -477,8 +495,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: {notes[-1]}")
 
     t0 = time.perf_counter()
+    untested = [r.label for r in rows if r.guidance is not None and r.guidance not in args.guidance]
+    if untested:
+        notes.append(f"left out, trained with a guidance not run here: {', '.join(untested)}")
+        print(f"note: {notes[-1]}")
     result = run(manifests, rows, data_root, args.seed, max_episodes, args.mode, args.checkpoint,
-                 progress=not args.no_progress)  # fmt: skip
+                 progress=not args.no_progress, guidances=args.guidance)  # fmt: skip
     for d in result["deltas"]:
         print(delta_line(d))
     rates, deltas = f"{NAME}_rates.png", f"{NAME}_deltas.png"

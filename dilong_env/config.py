@@ -41,6 +41,15 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "n_rays": 32,  # range-scan rays to static obstacles and walls (0: no "obstacles" key)
         "ray_range": 5.0,  # m, the scan's reach (ranges are capped here)
     },
+    "guidance": {
+        "type": "direct",  # "direct": the observation's goal offset is the goal; "path": a waypoint on
+        # the shortest free-space path to it (dilong_env.guidance), and progress is path distance
+        "cell_size": 0.25,  # m, grid of the path search
+        "lookahead": 2.0,  # m toward the farthest path point in sight: the observed waypoint
+        "sight": 8.0,  # m along the path within which that point is sought
+        "inflation": 1.0,  # m: the path keeps this far from obstacles where it can (a costmap's inflation)
+        "inflation_cost": 3.0,  # extra cost per metre of path right at an obstacle, falling to 0 at inflation
+    },
     "predictor": "cv",  # "none", "cv", "cv-sampled", "linear", "oracle", "dilong"
     "predictor_kwargs": {},  # extra constructor arguments (e.g. {"checkpoint": "..."} for dilong)
     "forecast": {
@@ -83,6 +92,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "action.type": ("holonomic", "unicycle"),
     "observation.type": ("forecast", "kinematics"),
     "observation.frame": ("world", "robot"),
+    "guidance.type": ("direct", "path"),
     "forecast.setting": ("long", "short"),
     "episode.protocol": ("replace", "random"),
 }
@@ -137,6 +147,9 @@ def validate_config(config: Mapping[str, Any]) -> None:
         "action.max_acceleration",
         "action.max_angular_speed",
         "observation.max_distance",
+        "guidance.cell_size",
+        "guidance.lookahead",
+        "guidance.sight",
         "forecast.interval",
         "episode.goal_radius",
         "episode.time_limit_factor",
@@ -150,6 +163,9 @@ def validate_config(config: Mapping[str, Any]) -> None:
         value = _get(config, key)
         if not value > 0:
             raise ConfigError(f"config {key!r} must be positive, got {value!r}")
+    for key in ("guidance.inflation", "guidance.inflation_cost"):
+        if _get(config, key) < 0:
+            raise ConfigError(f"config {key!r} must be >= 0, got {_get(config, key)!r}")
     if config["observation"]["n_rays"] < 0:
         raise ConfigError(f"config 'observation.n_rays' must be >= 0, got {config['observation']['n_rays']}")
     if not config["observation"]["ray_range"] > 0:

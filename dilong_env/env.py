@@ -23,6 +23,7 @@ from dilong_env.config import DEFAULT_CONFIG, ConfigError, merge_config, validat
 from dilong_env.episode_stats import EpisodeStats
 from dilong_env.episodes import Episode, replace_episodes, sample_random_episode
 from dilong_env.forecasting import ForecastProvider, ForecastSet, fill_invalid, predictor_identity
+from dilong_env.guidance import FreeSpaceGraph, Route
 from dilong_env.observations import ObservationInputs, make_observation_type
 from dilong_env.range_scan import RangeScanner
 from dilong_env.replay import ReactiveConfig, ReactiveCrowd, ReplayTracks
@@ -53,6 +54,7 @@ class SceneAssets:
     class_index: np.ndarray  # (A,) int
     radii: np.ndarray  # (A,) m
     is_pedestrian: np.ndarray  # (A,) bool
+    paths: FreeSpaceGraph | None = None  # shortest free paths (guidance, episode feasibility)
     scanner: RangeScanner | None = None
     forecasts: ForecastProvider | None = None
     renderer: Any = None
@@ -128,13 +130,16 @@ class DiLongCrowdEnv(gym.Env):
         if scene.has_semantic_map:
             labels = scene.semantic_labels
             obstacles = extract_obstacles(labels, scene.meters_per_pixel, classes=BLOCKING_CLASSES)
-            free = _free_space(labels, scene.meters_per_pixel, cfg["robot"]["radius"] + 0.1)
         else:
             obstacles = []
-            h, w = scene.image_size
-            free = _free_space(
-                np.ones((h, w), np.uint8), scene.meters_per_pixel, cfg["robot"]["radius"] + 0.1
-            )
+            labels = np.ones(scene.image_size, np.uint8)
+        free = _free_space(labels, scene.meters_per_pixel, cfg["robot"]["radius"] + 0.1)
+        # the robot's body plus the obstacle segments' thickness: where its centre can pass
+        passable = _clear_of_obstacles(labels, scene.meters_per_pixel, cfg["robot"]["radius"] + 0.05)
+        g = cfg["guidance"]
+        paths = FreeSpaceGraph(
+            passable, scene.meters_per_pixel, g["cell_size"], g["inflation"], g["inflation_cost"]
+        )
         world = World(obstacles, scene.extent_m, world_cfg)
         labels_arr = np.asarray(replay.labels)
         class_index = np.array([CLASS_INDEX.get(str(lb), 0) for lb in labels_arr], np.int64)
@@ -144,6 +149,7 @@ class DiLongCrowdEnv(gym.Env):
             replay=replay,
             obstacles=obstacles,
             free_space=free,
+            paths=paths,
             world=world,
             class_index=class_index,
             radii=radii,
@@ -198,6 +204,7 @@ class DiLongCrowdEnv(gym.Env):
             self._replace_pool[scene_id] = replace_episodes(
                 assets.episode_candidates, scene_id, self.config["episode"],
                 preferred_speed=self.config["robot"]["preferred_speed"],
+                connected=assets.paths.connected,
             )  # fmt: skip
         return self._replace_pool[scene_id]
 
@@ -233,6 +240,7 @@ class DiLongCrowdEnv(gym.Env):
             rng,
             ep_cfg,
             self.config["robot"]["preferred_speed"],
+            connected=assets.paths.connected,
         )
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
@@ -267,7 +275,10 @@ class DiLongCrowdEnv(gym.Env):
         self.t = episode.start_time
         self._goal = np.array(episode.goal, np.float64)
         start = np.array(episode.start, np.float64)
-        heading = float(np.arctan2(*(self._goal - start)[::-1]))
+        guidance = self.config["guidance"]
+        self._route: Route | None = assets.paths.route(self._goal) if guidance["type"] == "path" else None
+        self._robot_pos = start  # for the first waypoint
+        heading = float(np.arctan2(*(self._target() - start)[::-1]))
         # a fresh pymunk space per episode (a few ms): a reused one keeps internal state (its
         # spatial index, cached contacts) that made the same episode differ after other episodes
         assets.world = World(assets.world.obstacles, assets.world.bounds_m, assets.world.config)
@@ -276,7 +287,7 @@ class DiLongCrowdEnv(gym.Env):
         self._robot_pos = start.copy()
         self._robot_vel = np.zeros(2)
         self._stats = EpisodeStats(start, self._goal, self.dt)
-        self._prev_goal_dist = float(np.linalg.norm(self._goal - start))
+        self._prev_goal_dist = self._progress_distance()
         self._collided = False
         self._done = False
         self._robot_path = [start.copy()]
@@ -444,16 +455,17 @@ class DiLongCrowdEnv(gym.Env):
         goal_dist = math.hypot(*(self._goal - self._robot_pos))
         reached = goal_dist < self.config["episode"]["goal_radius"]
         intrusions = self._expected_intrusions()
+        progress_dist = self._progress_distance()
         rewards = reward_components(
             self.config["reward"],
             self.dt,
-            self._prev_goal_dist - goal_dist,
+            self._prev_goal_dist - progress_dist,
             reached,
             first_collision,
             ped_surface,
             intrusions,
         )
-        self._prev_goal_dist = goal_dist
+        self._prev_goal_dist = progress_dist
         terminated = reached or (self._collided and self.config["episode"]["terminate_on_collision"])
         truncated = not terminated and (self.t - self._t0) >= self._episode.time_limit - 1e-9
         self._done = terminated or truncated
@@ -550,7 +562,7 @@ class DiLongCrowdEnv(gym.Env):
             robot_position=self._robot_pos,
             robot_velocity=self._robot_vel,
             robot_heading=self._heading,
-            goal=self._goal,
+            goal=self._target(),
             agent_positions=pos,
             agent_velocities=vel,
             agent_classes=self._a.class_index[idx],
@@ -578,9 +590,22 @@ class DiLongCrowdEnv(gym.Env):
 
     # ----------------------------------------------------------------- scripted control and rendering
     def goal_action(self, speed: float | None = None) -> np.ndarray:
-        """The action that drives straight to the goal at the preferred speed (a baseline policy)."""
+        """Drive straight at the observed goal (the path waypoint with path guidance), preferred speed."""
         speed = self.config["robot"]["preferred_speed"] if speed is None else speed
-        return self.action_type.scripted(self._goal - self._robot_pos, speed, self._heading)
+        return self.action_type.scripted(self._target() - self._robot_pos, speed, self._heading)
+
+    def _target(self) -> np.ndarray:
+        """Where the observation says to head: the goal, or the path's waypoint with path guidance."""
+        if self._route is None:
+            return self._goal
+        g = self.config["guidance"]
+        return self._route.waypoint(self._robot_pos, g["lookahead"], g["sight"])
+
+    def _progress_distance(self) -> float:
+        """m left to the goal as the progress reward counts them: straight, or along the path."""
+        if self._route is None:
+            return math.hypot(*(self._goal - self._robot_pos))
+        return self._route.distance(self._robot_pos)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -651,17 +676,22 @@ def _assets_key(config: dict) -> tuple:
         config["mode"],
         config["observation"]["n_rays"],
         config["observation"]["ray_range"],
+        repr({k: v for k, v in config["guidance"].items() if k != "type"}),
     )
 
 
 def _free_space(labels: np.ndarray, meters_per_pixel: float, clearance_m: float) -> np.ndarray:
     """Walkable pixels at least ``clearance_m`` from blocking classes and from the image border."""
-    walkable = np.isin(labels, WALKABLE_CLASSES)
-    blocked = (~np.isin(labels, BLOCKING_CLASSES)).astype(np.uint8)
-    blocked[[0, -1], :] = 0
-    blocked[:, [0, -1]] = 0
-    dist = cv2.distanceTransform(blocked, cv2.DIST_L2, 3) * meters_per_pixel
-    return walkable & (dist >= clearance_m)
+    return np.isin(labels, WALKABLE_CLASSES) & _clear_of_obstacles(labels, meters_per_pixel, clearance_m)
+
+
+def _clear_of_obstacles(labels: np.ndarray, meters_per_pixel: float, clearance_m: float) -> np.ndarray:
+    """Pixels at least ``clearance_m`` from blocking classes and from the image border."""
+    unblocked = (~np.isin(labels, BLOCKING_CLASSES)).astype(np.uint8)
+    unblocked[[0, -1], :] = 0
+    unblocked[:, [0, -1]] = 0
+    dist = cv2.distanceTransform(unblocked, cv2.DIST_L2, 3) * meters_per_pixel
+    return dist >= clearance_m
 
 
 def _obstacle_segments(obstacles: list[np.ndarray], extent: tuple[float, float]) -> np.ndarray:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -81,8 +82,12 @@ def replace_episodes(
     episode_cfg: dict,
     seed: int | None = None,
     preferred_speed: float | None = None,
+    connected: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> list[Episode]:
     """Every episode of the replace protocol in a scene: one per long enough pedestrian track.
+
+    With ``connected(start, goal)``, tracks whose start and goal it says no free path joins are
+    left out (the robot could not follow the pedestrian through what the world makes a wall).
 
     With ``preferred_speed`` (m/s), tracks whose time limit would not let the robot cover the
     straight start-goal distance at that comfortable pace are left out (a jogger's 25 m in 14 s,
@@ -99,6 +104,8 @@ def replace_episodes(
         pos, valid = replay.positions_at(np.array([i]), np.array([t0, t1]))
         dist = float(np.linalg.norm(pos[0, 1] - pos[0, 0]))
         if not valid.all() or dist < episode_cfg["min_displacement"]:
+            continue
+        if connected is not None and not connected(pos[0, 0], pos[0, 1]):
             continue
         # the recording ends at replay.t_end: past it the scene is empty, so the limit stops there
         limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * (t1 - t0), replay.t_end - t0)
@@ -136,8 +143,12 @@ def sample_random_episode(
     preferred_speed: float,
     seed: int | None = None,
     tries: int = 200,
+    connected: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> Episode:
-    """Start and goal drawn in ``free_space`` (H, W bool: walkable with clearance), at least min apart."""
+    """Start and goal drawn in ``free_space`` (H, W bool: walkable with clearance), at least min apart.
+
+    With ``connected(start, goal)``, pairs it says no free path joins are drawn again.
+    """
     rows, cols = np.nonzero(free_space)
     if rows.size < 2:
         raise ValueError(f"scene {scene_id!r} has no free space for random episodes")
@@ -146,11 +157,12 @@ def sample_random_episode(
         start = np.array([cols[a] + 0.5, rows[a] + 0.5]) * meters_per_pixel
         goal = np.array([cols[b] + 0.5, rows[b] + 0.5]) * meters_per_pixel
         dist = float(np.linalg.norm(goal - start))
-        if dist >= episode_cfg["min_displacement"]:
+        if dist >= episode_cfg["min_displacement"] and (connected is None or connected(start, goal)):
             break
     else:
         raise ValueError(
-            f"scene {scene_id!r}: no start/goal pair {episode_cfg['min_displacement']} m apart found"
+            f"scene {scene_id!r}: no start/goal pair {episode_cfg['min_displacement']} m apart and joined "
+            f"by a free path found in {tries} draws"
         )
     t0 = float(rng.uniform(*time_range))
     limit = min(episode_cfg["max_time"], episode_cfg["time_limit_factor"] * dist / preferred_speed)

@@ -1,0 +1,225 @@
+"""Global guidance: the shortest free-space path to the goal, as a waypoint a few metres ahead.
+
+Replayed scenes have buildings, trees and walls between many starts and goals; a local planner
+or policy that sees only a 5 m range scan and is told where the goal lies walks into the first
+building on the straight line. SocNavBench and the iGibson social-navigation task give the robot
+a global path for this reason. With ``config["guidance"]["type"] = "path"`` the observation's
+goal offset is the waypoint ``lookahead`` metres along the shortest path through the scene's
+free space (the goal itself once it is nearer than that), and the progress reward counts metres
+of path distance. Whatever the guidance, episodes whose start and goal no free path joins are
+not drawn (`FreeSpaceGraph.connected`): in SDD's semantic masks some recorded pedestrians cross
+thin "structure" regions that the world turns into walls, and no robot could follow them.
+
+`FreeSpaceGraph` is built once per scene: a grid of ``cell_size`` metre cells (a cell is free
+when at least half of its pixels are walkable with the robot's clearance), 8-connected, with
+edge lengths in metres. `FreeSpaceGraph.route` runs one Dijkstra from the goal (scipy's csgraph,
+a few tens of ms on an SDD scene) and returns a `Route` whose distance and waypoint queries
+are cheap enough for every env step. Positions outside the free cells (the robot may pass
+closer to an obstacle than the clearance) are mapped to their nearest free cell.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+#: (row, col) steps of the four edge directions that, with their reverses, make 8-connectivity.
+_STEPS = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+class Route:
+    """Shortest paths from anywhere in a scene to one goal (metres, world frame)."""
+
+    def __init__(self, graph: FreeSpaceGraph, goal: np.ndarray, distances: np.ndarray, parents: np.ndarray):
+        self.graph = graph
+        self.goal = np.asarray(goal, np.float64)
+        self._dist = distances  # (n_nodes,) m from each free cell's centre to the goal cell's
+        self._parent = parents  # (n_nodes,) next node toward the goal, -9999 at the goal / unreachable
+        self.goal_node = graph.node_of(self.goal)
+
+    def reachable(self, position: np.ndarray) -> bool:
+        """Whether the goal can be reached from ``position`` through free cells."""
+        return bool(np.isfinite(self._dist[self.graph.node_of(position)]))
+
+    def distance(self, position: np.ndarray) -> float:
+        """Path distance (m) from ``position`` to the goal; the straight distance where unreachable."""
+        p = np.asarray(position, np.float64)
+        node = self.graph.node_of(p)
+        if node == self.goal_node or not np.isfinite(self._dist[node]):
+            return float(math.hypot(*(self.goal - p)))
+        to_cell = math.hypot(*(self.graph.centre(node) - p))
+        from_goal_cell = math.hypot(*(self.goal - self.graph.centre(self.goal_node)))
+        return float(to_cell + self._dist[node] + from_goal_cell)
+
+    def waypoint(self, position: np.ndarray, lookahead: float, sight: float) -> np.ndarray:
+        """The point to head for: ``lookahead`` metres toward the farthest point of the path within
+        ``sight`` metres that is in line of sight (the goal itself once it is nearer than that).
+
+        Aiming at the farthest visible point straightens the grid path's 45-degree zig-zags in the
+        open and still turns at corners. Unreachable goals give the goal itself: the robot is then
+        told where the goal is, as without guidance.
+        """
+        p = np.asarray(position, np.float64)
+        graph = self.graph
+        node = graph.node_of(p)
+        if not np.isfinite(self._dist[node]):
+            return self.goal.copy()
+        chain = [node]
+        while self._dist[node] - self._dist[chain[-1]] < sight and self._parent[chain[-1]] >= 0:
+            chain.append(int(self._parent[chain[-1]]))
+        points = [graph.centre(n) for n in chain]
+        if self._parent[chain[-1]] < 0:  # the path ends within sight: its last point is the goal
+            points[-1] = self.goal
+        # the farthest visible point, by bisection along the path; at least the next one
+        lo, hi = min(1, len(points) - 1), len(points) - 1
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if graph.visible(p, points[mid]):
+                lo = mid
+            else:
+                hi = mid - 1
+        aim = points[lo]
+        gap = float(math.hypot(*(aim - p)))
+        if gap <= lookahead:
+            return np.array(aim, np.float64)
+        return p + (aim - p) * (lookahead / gap)
+
+
+class FreeSpaceGraph:
+    """The 8-connected grid graph of a scene's free space, with a cache of routes by goal."""
+
+    def __init__(
+        self,
+        free_space: np.ndarray,
+        meters_per_pixel: float,
+        cell_size: float,
+        inflation: float = 1.0,
+        inflation_cost: float = 3.0,
+        max_routes: int = 256,
+    ):
+        free_space = np.asarray(free_space, bool)
+        if free_space.ndim != 2:
+            raise ValueError(f"free_space must be a 2-D (H, W) mask, got shape {free_space.shape}")
+        if not (cell_size > 0 and meters_per_pixel > 0):
+            raise ValueError(
+                f"cell_size and meters_per_pixel must be positive, got {cell_size}, {meters_per_pixel}"
+            )
+        if inflation < 0 or inflation_cost < 0:
+            raise ValueError(
+                f"inflation and inflation_cost must be >= 0, got {inflation} and {inflation_cost}"
+            )
+        self.cell = float(cell_size)
+        self.inflation = float(inflation)
+        self.inflation_cost = float(inflation_cost)
+        h, w = free_space.shape
+        rows = max(1, round(h * meters_per_pixel / cell_size))
+        cols = max(1, round(w * meters_per_pixel / cell_size))
+        share = cv2.resize(free_space.astype(np.float32), (cols, rows), interpolation=cv2.INTER_AREA)
+        self.free = share >= 0.5
+        if not self.free.any():
+            raise ValueError("the scene has no free cell to plan a path through")
+        self.shape = (rows, cols)
+        # each cell's nearest free cell, for positions in blocked cells
+        _, (near_r, near_c) = ndimage.distance_transform_edt(~self.free, return_indices=True)
+        self._node_index = np.full(self.shape, -1, np.int64)
+        cells = np.flatnonzero(self.free.ravel())
+        self._node_index.ravel()[cells] = np.arange(len(cells))
+        self._nearest = self._node_index[near_r, near_c]
+        self._cells = np.stack(np.unravel_index(cells, self.shape), axis=1)  # (n, 2) row, col
+        # m from each free cell to the nearest blocked one: the room the path leaves beside it
+        room = ndimage.distance_transform_edt(self.free) * self.cell
+        self.clearance = room[self.free]
+        self._open = room >= 0.5 * self.inflation  # cells a line of sight may cross
+        self.graph = self._edges()
+        self._component, _ = ndimage.label(self.free, structure=np.ones((3, 3), bool))
+        self._routes: OrderedDict[tuple[float, float], Route] = OrderedDict()
+        self.max_routes = int(max_routes)
+
+    def _edges(self):
+        """The symmetric sparse matrix of edge lengths (m) between neighbouring free cells."""
+        rows, cols = self.shape
+        r, c = self._cells[:, 0], self._cells[:, 1]
+        src, dst, length = [], [], []
+        for dr, dc in _STEPS:
+            r2, c2 = r + dr, c + dc
+            ok = (r2 < rows) & (c2 >= 0) & (c2 < cols)
+            ok[ok] = self.free[r2[ok], c2[ok]]
+            a, b = np.flatnonzero(ok), self._node_index[r2[ok], c2[ok]]
+            src.append(a)
+            dst.append(b)
+            room = 0.5 * (self.clearance[a] + self.clearance[b])
+            penalty = self._penalty(room)
+            length.append(self.cell * math.hypot(dr, dc) * (1.0 + penalty))
+        n = len(self._cells)
+        edges = (np.concatenate(length), (np.concatenate(src), np.concatenate(dst)))
+        return coo_matrix(edges, shape=(n, n)).tocsr()
+
+    def _penalty(self, room: np.ndarray) -> np.ndarray:
+        """Extra cost per metre of an edge with ``room`` metres beside it (a costmap's inflation)."""
+        if self.inflation == 0:
+            return np.zeros_like(room)
+        return self.inflation_cost * np.maximum(0.0, 1.0 - room / self.inflation)
+
+    def node_of(self, position: np.ndarray) -> int:
+        """The free cell holding ``position`` (m), or the nearest free cell to it."""
+        r = min(max(int(position[1] / self.cell), 0), self.shape[0] - 1)
+        c = min(max(int(position[0] / self.cell), 0), self.shape[1] - 1)
+        return int(self._nearest[r, c])
+
+    def connected(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether a path through free cells joins positions ``a`` and ``b`` (m)."""
+        (ra, ca), (rb, cb) = self._cells[self.node_of(a)], self._cells[self.node_of(b)]
+        return bool(self._component[ra, ca] == self._component[rb, cb])
+
+    def visible(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the segment from ``a`` to ``b`` (m) keeps half the inflation distance from obstacles.
+
+        Sampled every half cell; the robot's own cell does not count, so a robot already close to
+        an obstacle can still see the way out.
+        """
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        n = max(2, int(math.hypot(*(b - a)) / (0.5 * self.cell)) + 2)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        pts = a + t * (b - a)
+        cols = np.clip((pts[:, 0] / self.cell).astype(np.int64), 0, self.shape[1] - 1)
+        rows = np.clip((pts[:, 1] / self.cell).astype(np.int64), 0, self.shape[0] - 1)
+        return bool(self._open[rows[1:], cols[1:]].all())
+
+    def centre(self, node: int) -> np.ndarray:
+        """The centre (x, y) in metres of a node's cell."""
+        r, c = self._cells[node]
+        return np.array([(c + 0.5) * self.cell, (r + 0.5) * self.cell])
+
+    def _path_lengths(self, cost: np.ndarray, parent: np.ndarray) -> np.ndarray:
+        """Metres along the cheapest paths (the costs include the inflation penalty); inf if unreachable."""
+        metres = np.full(len(cost), np.inf)
+        reached = np.flatnonzero(np.isfinite(cost))
+        order = reached[np.argsort(cost[reached], kind="stable")]  # a node's parent comes first
+        step = np.zeros(len(cost))
+        has_parent = parent[order] >= 0
+        child, up = order[has_parent], parent[order][has_parent]
+        step[child] = self.cell * np.hypot(*(self._cells[child] - self._cells[up]).T)
+        metres[order[0]] = 0.0
+        for node, p in zip(child.tolist(), up.tolist(), strict=True):
+            metres[node] = metres[p] + step[node]
+        return metres
+
+    def route(self, goal: np.ndarray) -> Route:
+        """Shortest paths to ``goal`` (m), computed once per goal and kept for the next episodes."""
+        key = (round(float(goal[0]), 6), round(float(goal[1]), 6))
+        if key in self._routes:
+            self._routes.move_to_end(key)
+            return self._routes[key]
+        source = self.node_of(np.asarray(goal, np.float64))
+        cost, parent = dijkstra(self.graph, directed=False, indices=source, return_predecessors=True)
+        route = Route(self, np.asarray(goal, np.float64), self._path_lengths(cost, parent), parent)
+        self._routes[key] = route
+        if len(self._routes) > self.max_routes:
+            self._routes.popitem(last=False)
+        return route
