@@ -4,18 +4,23 @@ Replayed scenes have buildings, trees and walls between many starts and goals; a
 or policy that sees only a 5 m range scan and is told where the goal lies walks into the first
 building on the straight line. SocNavBench and the iGibson social-navigation task give the robot
 a global path for this reason. With ``config["guidance"]["type"] = "path"`` the observation's
-goal offset is the waypoint ``lookahead`` metres along the shortest path through the scene's
-free space (the goal itself once it is nearer than that), and the progress reward counts metres
-of path distance. Whatever the guidance, episodes whose start and goal no free path joins are
-not drawn (`FreeSpaceGraph.connected`): in SDD's semantic masks some recorded pedestrians cross
-thin "structure" regions that the world turns into walls, and no robot could follow them.
+goal offset is a waypoint ``lookahead`` metres toward the farthest point of the shortest path
+(within ``sight`` metres of it) that is in line of sight, the goal itself once it is nearer,
+and the progress reward counts metres of path distance. Whatever the guidance, episodes whose
+start and goal no free path joins are not drawn (`FreeSpaceGraph.connected`): in SDD's semantic
+masks some recorded pedestrians cross thin "structure" regions that the world turns into walls,
+and no robot could follow them.
 
 `FreeSpaceGraph` is built once per scene: a grid of ``cell_size`` metre cells (a cell is free
-when at least half of its pixels are walkable with the robot's clearance), 8-connected, with
-edge lengths in metres. `FreeSpaceGraph.route` runs one Dijkstra from the goal (scipy's csgraph,
-a few tens of ms on an SDD scene) and returns a `Route` whose distance and waypoint queries
-are cheap enough for every env step. Positions outside the free cells (the robot may pass
-closer to an obstacle than the clearance) are mapped to their nearest free cell.
+when at least half of its pixels are clear of obstacles by the robot's radius), 8-connected.
+An edge costs its length times ``1 + inflation_cost * max(0, 1 - room / inflation)``, ``room``
+being the metres to the nearest blocked cell: as a costmap's inflation layer does, this keeps
+paths off walls where there is space, and the waypoint's line of sight must keep half of
+``inflation`` from them. `FreeSpaceGraph.route` runs one Dijkstra from the goal (scipy's
+csgraph, a few ms on an SDD scene), measures the cheapest paths in metres, and returns a
+`Route` whose distance and waypoint queries are cheap enough for every env step. Positions
+outside the free cells (the robot may pass closer to an obstacle than the clearance) are
+mapped to their nearest free cell.
 """
 
 from __future__ import annotations
@@ -73,18 +78,12 @@ class Route:
         chain = [node]
         while self._dist[node] - self._dist[chain[-1]] < sight and self._parent[chain[-1]] >= 0:
             chain.append(int(self._parent[chain[-1]]))
-        points = [graph.centre(n) for n in chain]
+        points = graph.centres[chain]
         if self._parent[chain[-1]] < 0:  # the path ends within sight: its last point is the goal
             points[-1] = self.goal
-        # the farthest visible point, by bisection along the path; at least the next one
-        lo, hi = min(1, len(points) - 1), len(points) - 1
-        while lo < hi:
-            mid = (lo + hi + 1) // 2
-            if graph.visible(p, points[mid]):
-                lo = mid
-            else:
-                hi = mid - 1
-        aim = points[lo]
+        seen = np.flatnonzero(graph.visible_from(p, points))
+        # the farthest visible point of the path; at least the next one
+        aim = points[max(min(1, len(points) - 1), int(seen[-1]) if len(seen) else 0)]
         gap = float(math.hypot(*(aim - p)))
         if gap <= lookahead:
             return np.array(aim, np.float64)
@@ -132,6 +131,7 @@ class FreeSpaceGraph:
         self._node_index.ravel()[cells] = np.arange(len(cells))
         self._nearest = self._node_index[near_r, near_c]
         self._cells = np.stack(np.unravel_index(cells, self.shape), axis=1)  # (n, 2) row, col
+        self.centres = (self._cells[:, ::-1] + 0.5) * self.cell  # (n, 2) x, y in metres
         # m from each free cell to the nearest blocked one: the room the path leaves beside it
         room = ndimage.distance_transform_edt(self.free) * self.cell
         self.clearance = room[self.free]
@@ -177,38 +177,42 @@ class FreeSpaceGraph:
         (ra, ca), (rb, cb) = self._cells[self.node_of(a)], self._cells[self.node_of(b)]
         return bool(self._component[ra, ca] == self._component[rb, cb])
 
-    def visible(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """Whether the segment from ``a`` to ``b`` (m) keeps half the inflation distance from obstacles.
+    def visible_from(self, a: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """(K,) whether each segment from ``a`` to ``targets[k]`` (m) keeps half the inflation
+        distance from obstacles.
 
-        Sampled every half cell; the robot's own cell does not count, so a robot already close to
-        an obstacle can still see the way out.
+        Sampled every half cell of the longest segment; the robot's own position does not count,
+        so a robot already close to an obstacle can still see the way out.
         """
-        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-        n = max(2, int(math.hypot(*(b - a)) / (0.5 * self.cell)) + 2)
-        t = np.linspace(0.0, 1.0, n)[:, None]
-        pts = a + t * (b - a)
-        cols = np.clip((pts[:, 0] / self.cell).astype(np.int64), 0, self.shape[1] - 1)
-        rows = np.clip((pts[:, 1] / self.cell).astype(np.int64), 0, self.shape[0] - 1)
-        return bool(self._open[rows[1:], cols[1:]].all())
+        a = np.asarray(a, np.float64)
+        delta = np.asarray(targets, np.float64).reshape(-1, 2) - a
+        n = max(2, int(np.sqrt((delta * delta).sum(axis=1).max()) / (0.5 * self.cell)) + 2)
+        t = np.linspace(0.0, 1.0, n)[1:, None]  # (n - 1, 1)
+        xs = ((a[0] + t.T * delta[:, :1]) / self.cell).astype(np.int64)  # (K, n - 1)
+        ys = ((a[1] + t.T * delta[:, 1:]) / self.cell).astype(np.int64)
+        np.clip(xs, 0, self.shape[1] - 1, out=xs)
+        np.clip(ys, 0, self.shape[0] - 1, out=ys)
+        return self._open[ys, xs].all(axis=1)
+
+    def visible(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the segment from ``a`` to ``b`` (m) keeps half the inflation distance from obstacles."""
+        return bool(self.visible_from(a, np.asarray(b, np.float64)[None])[0])
 
     def centre(self, node: int) -> np.ndarray:
         """The centre (x, y) in metres of a node's cell."""
-        r, c = self._cells[node]
-        return np.array([(c + 0.5) * self.cell, (r + 0.5) * self.cell])
+        return self.centres[node].copy()
 
     def _path_lengths(self, cost: np.ndarray, parent: np.ndarray) -> np.ndarray:
         """Metres along the cheapest paths (the costs include the inflation penalty); inf if unreachable."""
-        metres = np.full(len(cost), np.inf)
-        reached = np.flatnonzero(np.isfinite(cost))
-        order = reached[np.argsort(cost[reached], kind="stable")]  # a node's parent comes first
-        step = np.zeros(len(cost))
-        has_parent = parent[order] >= 0
-        child, up = order[has_parent], parent[order][has_parent]
-        step[child] = self.cell * np.hypot(*(self._cells[child] - self._cells[up]).T)
-        metres[order[0]] = 0.0
-        for node, p in zip(child.tolist(), up.tolist(), strict=True):
-            metres[node] = metres[p] + step[node]
-        return metres
+        n = len(cost)
+        reached = np.isfinite(cost)
+        up = np.where(reached & (parent >= 0), parent, np.arange(n))  # the root points at itself
+        step = np.hypot(*(self.centres - self.centres[up]).T)
+        # pointer jumping: after k rounds each node holds the length of its first 2^k steps
+        total, anc = step.copy(), up.copy()
+        while not np.array_equal(anc, anc[anc]):  # until every pointer is at its root
+            total, anc = total + total[anc], anc[anc]
+        return np.where(reached, total, np.inf)
 
     def route(self, goal: np.ndarray) -> Route:
         """Shortest paths to ``goal`` (m), computed once per goal and kept for the next episodes."""
