@@ -122,3 +122,20 @@ def test_episode_cap_covers_every_scene() -> None:
     capped = navigation.cap_episodes(eps, 5)
     assert [e.scene for e in capped] == ["a", "a", "b", "b", "c"]
     assert navigation.cap_episodes(eps, None) == eps and navigation.cap_episodes(eps, 50) == eps
+
+
+def test_each_guidance_runs_the_manifests_again(cache_dir: Path) -> None:
+    rows = [Row("goal", "goal", "none"), Row("goal on paths", "goal", "none", guidance="path")]
+    result = navigation.run(
+        ["plaza-5"], rows, None, max_episodes=2, progress=False, guidances=("direct", "path")
+    )
+    ran = [(r["manifest"], r["label"], r["guidance"]) for r in result["records"]]
+    # the row restricted to path guidance (as a policy trained with it is) runs only there
+    assert ran == [
+        ("plaza-5", "goal", "direct"),
+        ("plaza-5 (path guidance)", "goal", "path"),
+        ("plaza-5 (path guidance)", "goal on paths", "path"),
+    ]
+    # the same planner under the same guidance drives the same episodes
+    _, path, restricted = result["records"]
+    assert path["episodes"]["success"] == restricted["episodes"]["success"]
