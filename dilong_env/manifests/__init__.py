@@ -5,7 +5,8 @@
   shared data (gates/video2, hyang/video8, nexus/video5), replacing recorded pedestrians;
 - ``sdd-test-random.json``: 20 episodes on each of those videos with the random protocol (start
   and goal drawn in free space, the recorded crowd replayed from a random time), because those
-  three videos hold only 19 pedestrian tracks the replace protocol admits.
+  three videos hold only 16 pedestrian tracks the replace protocol admits (19 before episodes
+  needed a free path from start to goal).
 
 Each scene's episodes are distinct pedestrian tracks, drawn without replacement from all that the
 replace protocol admits (all of them when there are fewer): a replayed episode is deterministic,
