@@ -10,6 +10,9 @@ Frames: with ``observation.frame = "world"`` the heading is in the observation a
 types work. With ``"robot"`` the world heading is not observable, so only unicycle actions
 (which are relative to the heading) are supported; `Policy.reset` refuses the holonomic case.
 
+With path guidance (`dilong_env.guidance`) the observed goal is a waypoint on the path; every
+planner then aims along the waypoint's direction as far as the path's remaining length.
+
 - `GoalPolicy` ("goal"): straight to the goal at the preferred speed.
 - `SocialForcePolicy` ("social-force"): the robot as one more walker of the social-force model.
 - `ForecastMPCPolicy` ("forecast-mpc"): sampling MPC over constant-velocity commands, scored
@@ -149,8 +152,15 @@ class _BasePolicy:
                 self._shapes["forecast_weights"]
             )[real]
         classes = np.argmax(agents[:, 4:], axis=1) if len(agents) else np.zeros(0, np.int64)
+        goal = robot[0:2]
+        near = math.hypot(goal[0], goal[1])
+        if robot[2] > near + 1e-3 and near > _EPS:
+            # path guidance: the offset is a waypoint and robot[2] the path left, so the planner
+            # aims as far as the goal along the waypoint's direction (no slowing down at it, no
+            # rollout that stops counting where the waypoint is reached)
+            goal = goal * (robot[2] / near)
         return _View(
-            goal=robot[0:2],
+            goal=goal,
             velocity=robot[3:5],
             heading=math.atan2(robot[6], robot[5]),
             positions=agents[:, 0:2],

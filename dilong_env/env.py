@@ -568,6 +568,7 @@ class DiLongCrowdEnv(gym.Env):
             agent_classes=self._a.class_index[idx],
             forecasts=forecasts,
             forecast_weights=weights,
+            goal_distance=None if self._route is None else self._route.distance(self._robot_pos),
             ranges=self._a.scanner.scan(
                 self._robot_pos, self._heading if self.config["observation"]["frame"] == "robot" else 0.0
             ),

@@ -5,6 +5,8 @@ images) in a Dict space, so every key is 1-D; the logical shape below is recover
 ``obs[key].reshape(observation_shapes(config)[key])`` (C-order):
 
 - ``robot`` (7,): goal offset (x, y), goal distance, velocity (x, y), cos and sin of the heading;
+  with path guidance (`dilong_env.guidance`) the offset is the path's next waypoint and the
+  distance is what is left of the path, so a waypoint nearer than that is not the goal;
 - ``agents`` (N, 4 + C): per observed agent, offset (x, y) from the robot, velocity (x, y) and a
   one-hot of its class (C = 6: Pedestrian, Biker, Skater, Cart, Car, Bus);
 - ``agents_mask`` (N,): 1 for a real agent, 0 for padding (padded rows are all zero);
@@ -49,6 +51,7 @@ class ObservationInputs:
     forecasts: np.ndarray | None  # (n, S, H, 2) absolute positions
     forecast_weights: np.ndarray | None  # (n, S)
     ranges: np.ndarray | None = None  # (R,) range scan, m
+    goal_distance: float | None = None  # m left to the goal (path guidance); None = |goal - robot|
 
 
 class KinematicsObservation:
@@ -116,7 +119,9 @@ class KinematicsObservation:
         heading = x.robot_heading if self.frame == "world" else 0.0
         robot = np.empty(7, np.float32)
         robot[0:2] = goal
-        robot[2] = np.sqrt(goal[0] * goal[0] + goal[1] * goal[1])
+        robot[2] = (
+            np.sqrt(goal[0] * goal[0] + goal[1] * goal[1]) if x.goal_distance is None else x.goal_distance
+        )
         robot[3:5] = vel
         robot[5] = np.cos(heading)
         robot[6] = np.sin(heading)

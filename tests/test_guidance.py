@@ -139,6 +139,9 @@ def test_path_guidance_observes_the_waypoint_and_rewards_path_progress(data_root
     offset = obs_p["robot"][:2]
     assert np.hypot(*offset) <= path.config["guidance"]["lookahead"] + 1e-5
     np.testing.assert_allclose(offset, route.waypoint(start, 2.0, 8.0) - start, atol=1e-5)
+    # the distance is the path left, not the waypoint's: it tells a waypoint from the goal
+    assert obs_p["robot"][2] == pytest.approx(route.distance(start), rel=1e-6)
+    assert obs_d["robot"][2] == pytest.approx(np.hypot(*(goal - start)), rel=1e-6)
     before = route.distance(start)
     _, _, _, _, info = path.step(path.goal_action())
     progress = before - route.distance(path._robot_pos)

@@ -297,3 +297,17 @@ def test_forecast_mpc_handles_a_full_observation() -> None:
     assert action.shape == env.action_space.shape and env.action_space.contains(action)
     assert 0.0 <= policy.last["risk"] <= 1.0 and np.isfinite(policy.last["score"])
     assert 0.0 <= policy.last["forecast_age"] <= 1.0
+
+
+def test_a_waypoint_nearer_than_the_path_left_is_not_slowed_for() -> None:
+    env = DiLongCrowdEnv(config={**FAST, "predictor": "none", "observation": {"type": "kinematics"}})
+    obs, _ = env.reset(seed=0)
+    policy = GoalPolicy()
+    policy.reset(env)
+    obs["robot"][:3] = [0.5, 0.0, 0.5]  # the goal itself, 0.5 m ahead: slow down for it
+    slowed = policy.act(obs, env)
+    obs["robot"][2] = 12.0  # path guidance: a waypoint 0.5 m ahead with 12 m of path left
+    cruising = policy.act(obs, env)
+    speed = env.config["robot"]["preferred_speed"] / env.config["action"]["max_speed"]
+    np.testing.assert_allclose(cruising, [speed, 0.0], atol=1e-6)
+    assert slowed[0] == pytest.approx(0.5 * speed) and slowed[1] == pytest.approx(0.0)
