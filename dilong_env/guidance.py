@@ -44,7 +44,7 @@ class Route:
     def __init__(self, graph: FreeSpaceGraph, goal: np.ndarray, distances: np.ndarray, parents: np.ndarray):
         self.graph = graph
         self.goal = np.asarray(goal, np.float64)
-        self._dist = distances  # (n_nodes,) m from each free cell's centre to the goal cell's
+        self._dist = distances  # (n_nodes,) m along the cheapest path from each cell's centre to the goal's
         self._parent = parents  # (n_nodes,) next node toward the goal, -9999 at the goal / unreachable
         self.goal_node = graph.node_of(self.goal)
 

@@ -43,11 +43,13 @@ def test_gymnasium_and_sb3_check_env_pass_without_warnings() -> None:
         sb3_check_env(DiLongCrowdEnv(config=FAST), warn=True)
 
 
-def test_check_env_on_sdd_scene(data_root: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("guidance", ["direct", "path"])
+def test_check_env_on_sdd_scene(data_root: Path, tmp_path: Path, guidance: str) -> None:
     from gymnasium.utils.env_checker import check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    cfg = {"scene": "sdd:hyang/video8", "data_root": str(data_root), "forecast": {"cache_dir": str(tmp_path)}}
+    cfg = {"scene": "sdd:hyang/video8", "data_root": str(data_root), "forecast": {"cache_dir": str(tmp_path)},
+           "guidance": {"type": guidance}}  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_env(DiLongCrowdEnv(config=cfg), skip_render_check=True)
