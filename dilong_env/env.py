@@ -137,9 +137,15 @@ class DiLongCrowdEnv(gym.Env):
         # the robot's body plus the obstacle segments' thickness: where its centre can pass
         passable = _clear_of_obstacles(labels, scene.meters_per_pixel, cfg["robot"]["radius"] + 0.05)
         g = cfg["guidance"]
-        paths = FreeSpaceGraph(
-            passable, scene.meters_per_pixel, g["cell_size"], g["inflation"], g["inflation_cost"]
-        )
+        try:
+            paths = FreeSpaceGraph(
+                passable, scene.meters_per_pixel, g["cell_size"], g["inflation"], g["inflation_cost"]
+            )
+        except ValueError as exc:
+            raise ValueError(
+                f"scene {scene_id!r}: {exc} (guidance.cell_size {g['cell_size']} m, robot radius "
+                f"{cfg['robot']['radius']} m); lower them or check the scene's semantic map"
+            ) from None
         world = World(obstacles, scene.extent_m, world_cfg)
         labels_arr = np.asarray(replay.labels)
         class_index = np.array([CLASS_INDEX.get(str(lb), 0) for lb in labels_arr], np.int64)
@@ -677,7 +683,8 @@ def _assets_key(config: dict) -> tuple:
         config["mode"],
         config["observation"]["n_rays"],
         config["observation"]["ray_range"],
-        repr({k: v for k, v in config["guidance"].items() if k != "type"}),
+        # the free-space graph (lookahead and sight are read per step)
+        tuple(config["guidance"][k] for k in ("cell_size", "inflation", "inflation_cost")),
     )
 
 

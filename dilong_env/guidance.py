@@ -53,14 +53,26 @@ class Route:
         return bool(np.isfinite(self._dist[self.graph.node_of(position)]))
 
     def distance(self, position: np.ndarray) -> float:
-        """Path distance (m) from ``position`` to the goal; the straight distance where unreachable."""
+        """Path distance (m) from ``position`` to the goal; the straight distance where unreachable.
+
+        The smallest ``|p - c| + D(c)`` over the free cells ``c`` of the 3 x 3 block around the
+        position (its nearest free cell when the block has none), so the distance falls steadily
+        as the robot moves along the path instead of rising inside each cell; within two cells of
+        the goal it is the straight distance.
+        """
         p = np.asarray(position, np.float64)
-        node = self.graph.node_of(p)
-        if node == self.goal_node or not np.isfinite(self._dist[node]):
+        graph = self.graph
+        if math.hypot(*(self.goal - p)) <= 2.0 * graph.cell:
             return float(math.hypot(*(self.goal - p)))
-        to_cell = math.hypot(*(self.graph.centre(node) - p))
-        from_goal_cell = math.hypot(*(self.goal - self.graph.centre(self.goal_node)))
-        return float(to_cell + self._dist[node] + from_goal_cell)
+        nodes = graph.nodes_around(p)
+        dist = self._dist[nodes]
+        finite = np.isfinite(dist)
+        if not finite.any():
+            return float(math.hypot(*(self.goal - p)))
+        nodes, dist = nodes[finite], dist[finite]
+        to_cell = np.hypot(*(graph.centres[nodes] - p).T)
+        from_goal_cell = math.hypot(*(self.goal - graph.centres[self.goal_node]))
+        return float((to_cell + dist).min() + from_goal_cell)
 
     def waypoint(self, position: np.ndarray, lookahead: float, sight: float) -> np.ndarray:
         """The point to head for: ``lookahead`` metres toward the farthest point of the path within
@@ -100,7 +112,7 @@ class FreeSpaceGraph:
         cell_size: float,
         inflation: float = 1.0,
         inflation_cost: float = 3.0,
-        max_routes: int = 256,
+        max_routes: int = 64,
     ):
         free_space = np.asarray(free_space, bool)
         if free_space.ndim != 2:
@@ -131,11 +143,13 @@ class FreeSpaceGraph:
         self._node_index.ravel()[cells] = np.arange(len(cells))
         self._nearest = self._node_index[near_r, near_c]
         self._cells = np.stack(np.unravel_index(cells, self.shape), axis=1)  # (n, 2) row, col
-        self.centres = (self._cells[:, ::-1] + 0.5) * self.cell  # (n, 2) x, y in metres
+        # the grid spans the image exactly, so its cells are cell_size up to rounding, per axis
+        self.cell_xy = np.array([w * meters_per_pixel / cols, h * meters_per_pixel / rows])
+        self.centres = (self._cells[:, ::-1] + 0.5) * self.cell_xy  # (n, 2) x, y in metres
         # m from each free cell to the nearest blocked one: the room the path leaves beside it
-        room = ndimage.distance_transform_edt(self.free) * self.cell
+        room = ndimage.distance_transform_edt(self.free, sampling=self.cell_xy[::-1])
         self.clearance = room[self.free]
-        self._open = room >= 0.5 * self.inflation  # cells a line of sight may cross
+        self._open = self.free & (room >= 0.5 * self.inflation)  # cells a line of sight may cross
         self.graph = self._edges()
         self._component, _ = ndimage.label(self.free, structure=np.ones((3, 3), bool))
         self._routes: OrderedDict[tuple[float, float], Route] = OrderedDict()
@@ -155,7 +169,7 @@ class FreeSpaceGraph:
             dst.append(b)
             room = 0.5 * (self.clearance[a] + self.clearance[b])
             penalty = self._penalty(room)
-            length.append(self.cell * math.hypot(dr, dc) * (1.0 + penalty))
+            length.append(math.hypot(dr * self.cell_xy[1], dc * self.cell_xy[0]) * (1.0 + penalty))
         n = len(self._cells)
         edges = (np.concatenate(length), (np.concatenate(src), np.concatenate(dst)))
         return coo_matrix(edges, shape=(n, n)).tocsr()
@@ -168,8 +182,8 @@ class FreeSpaceGraph:
 
     def node_of(self, position: np.ndarray) -> int:
         """The free cell holding ``position`` (m), or the nearest free cell to it."""
-        r = min(max(int(position[1] / self.cell), 0), self.shape[0] - 1)
-        c = min(max(int(position[0] / self.cell), 0), self.shape[1] - 1)
+        r = min(max(int(position[1] / self.cell_xy[1]), 0), self.shape[0] - 1)
+        c = min(max(int(position[0] / self.cell_xy[0]), 0), self.shape[1] - 1)
         return int(self._nearest[r, c])
 
     def connected(self, a: np.ndarray, b: np.ndarray) -> bool:
@@ -188,8 +202,8 @@ class FreeSpaceGraph:
         delta = np.asarray(targets, np.float64).reshape(-1, 2) - a
         n = max(2, int(np.sqrt((delta * delta).sum(axis=1).max()) / (0.5 * self.cell)) + 2)
         t = np.linspace(0.0, 1.0, n)[1:, None]  # (n - 1, 1)
-        xs = ((a[0] + t.T * delta[:, :1]) / self.cell).astype(np.int64)  # (K, n - 1)
-        ys = ((a[1] + t.T * delta[:, 1:]) / self.cell).astype(np.int64)
+        xs = ((a[0] + t.T * delta[:, :1]) / self.cell_xy[0]).astype(np.int64)  # (K, n - 1)
+        ys = ((a[1] + t.T * delta[:, 1:]) / self.cell_xy[1]).astype(np.int64)
         np.clip(xs, 0, self.shape[1] - 1, out=xs)
         np.clip(ys, 0, self.shape[0] - 1, out=ys)
         return self._open[ys, xs].all(axis=1)
@@ -197,6 +211,14 @@ class FreeSpaceGraph:
     def visible(self, a: np.ndarray, b: np.ndarray) -> bool:
         """Whether the segment from ``a`` to ``b`` (m) keeps half the inflation distance from obstacles."""
         return bool(self.visible_from(a, np.asarray(b, np.float64)[None])[0])
+
+    def nodes_around(self, position: np.ndarray) -> np.ndarray:
+        """The free cells of the 3 x 3 block around ``position`` (m); its nearest free cell if none."""
+        r = int(position[1] / self.cell_xy[1])
+        c = int(position[0] / self.cell_xy[0])
+        block = self._node_index[max(r - 1, 0) : max(r + 2, 0), max(c - 1, 0) : max(c + 2, 0)].ravel()
+        block = block[block >= 0]
+        return block if len(block) else np.array([self.node_of(position)])
 
     def centre(self, node: int) -> np.ndarray:
         """The centre (x, y) in metres of a node's cell."""
@@ -222,7 +244,9 @@ class FreeSpaceGraph:
             return self._routes[key]
         source = self.node_of(np.asarray(goal, np.float64))
         cost, parent = dijkstra(self.graph, directed=False, indices=source, return_predecessors=True)
-        route = Route(self, np.asarray(goal, np.float64), self._path_lengths(cost, parent), parent)
+        # float32 / int32 halve a route's memory (~0.15 MB on an SDD scene); metres stay exact to 1e-5
+        lengths = self._path_lengths(cost, parent).astype(np.float32)
+        route = Route(self, np.asarray(goal, np.float64), lengths, parent.astype(np.int32))
         self._routes[key] = route
         if len(self._routes) > self.max_routes:
             self._routes.popitem(last=False)

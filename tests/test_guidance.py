@@ -148,3 +148,23 @@ def test_path_guidance_observes_the_waypoint_and_rewards_path_progress(data_root
     assert info["rewards"]["progress"] == pytest.approx(path.config["reward"]["progress"] * progress)
     direct.close()
     path.close()
+
+
+def test_path_distance_falls_steadily_along_a_straight_run() -> None:
+    graph = FreeSpaceGraph(_mask(), MPP, cell_size=0.25, inflation=0.0)
+    goal = np.array([9.0, 5.0])
+    route = graph.route(goal)
+    xs = np.arange(1.0, 8.0, 0.05)
+    d = np.array([route.distance(np.array([x, 5.0])) for x in xs])
+    steps = np.diff(d)
+    assert (steps < 0).all()  # never rises while the robot drives straight at the goal
+    np.testing.assert_allclose(steps, -0.05, atol=0.03)
+    # at most about a cell diagonal longer than the straight 8 m (from and to the cell centres)
+    assert 8.0 <= d[0] <= 8.0 + 0.25 * math.sqrt(2)
+
+
+def test_zero_inflation_sight_does_not_cross_walls() -> None:
+    graph = FreeSpaceGraph(_mask(wall_x=5.0, gap=(1.0, 2.5)), MPP, cell_size=0.25, inflation=0.0)
+    assert not graph.visible(np.array([2.0, 8.0]), np.array([8.0, 8.0]))
+    waypoint = graph.route(np.array([6.0, 4.0])).waypoint(np.array([4.0, 4.0]), 2.0, 8.0)
+    assert waypoint[1] < 3.0  # toward the gap, not through the wall
