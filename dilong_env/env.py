@@ -283,17 +283,18 @@ class DiLongCrowdEnv(gym.Env):
         start = np.array(episode.start, np.float64)
         guidance = self.config["guidance"]
         self._route: Route | None = assets.paths.route(self._goal) if guidance["type"] == "path" else None
-        self._robot_pos = start  # for the first waypoint
+        self._robot_pos = start.copy()
         heading = float(np.arctan2(*(self._target() - start)[::-1]))
         # a fresh pymunk space per episode (a few ms): a reused one keeps internal state (its
         # spatial index, cached contacts) that made the same episode differ after other episodes
         assets.world = World(assets.world.obstacles, assets.world.bounds_m, assets.world.config)
         assets.world.reset_robot(start, heading)
         self._heading = heading
-        self._robot_pos = start.copy()
         self._robot_vel = np.zeros(2)
         self._stats = EpisodeStats(start, self._goal, self.dt)
-        self._prev_goal_dist = self._progress_distance()
+        # m left to the goal from where the robot is, as progress counts them; the observation's
+        # goal distance under path guidance (set before every observation)
+        self._distance_left = self._progress_distance()
         self._collided = False
         self._done = False
         self._robot_path = [start.copy()]
@@ -465,13 +466,13 @@ class DiLongCrowdEnv(gym.Env):
         rewards = reward_components(
             self.config["reward"],
             self.dt,
-            self._prev_goal_dist - progress_dist,
+            self._distance_left - progress_dist,
             reached,
             first_collision,
             ped_surface,
             intrusions,
         )
-        self._prev_goal_dist = progress_dist
+        self._distance_left = progress_dist
         terminated = reached or (self._collided and self.config["episode"]["terminate_on_collision"])
         truncated = not terminated and (self.t - self._t0) >= self._episode.time_limit - 1e-9
         self._done = terminated or truncated
@@ -574,7 +575,7 @@ class DiLongCrowdEnv(gym.Env):
             agent_classes=self._a.class_index[idx],
             forecasts=forecasts,
             forecast_weights=weights,
-            goal_distance=None if self._route is None else self._route.distance(self._robot_pos),
+            goal_distance=None if self._route is None else self._distance_left,
             ranges=self._a.scanner.scan(
                 self._robot_pos, self._heading if self.config["observation"]["frame"] == "robot" else 0.0
             ),
