@@ -46,6 +46,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from agents.features import CrowdFeaturesExtractor
 from agents.planners import POLICIES
+from agents.residual import ResidualAction, ResidualController
 from dilong_env import ENV_ID
 from dilong_env.config import DEFAULT_CONFIG, merge_config, validate_config
 from dilong_env.episodes import Episode, read_manifest, write_manifest
@@ -329,8 +330,6 @@ def _wrapped_env(
     if episodes is not None:
         env = ManifestEpisodes(env, episodes)
     if residual is not None:
-        from agents.residual import ResidualAction
-
         env = ResidualAction(env, residual, residual_scale)
     return env
 
@@ -620,8 +619,6 @@ class SB3Policy:
         residual: str | None = None,
         residual_scale: float = 1.0,
     ):
-        from agents.residual import ResidualController
-
         self.model = model
         self.name = name
         self.deterministic = deterministic
