@@ -47,6 +47,8 @@ class Route:
         self._dist = distances  # (n_nodes,) m along the cheapest path from each cell's centre to the goal's
         self._parent = parents  # (n_nodes,) next node toward the goal, -9999 at the goal / unreachable
         self.goal_node = graph.node_of(self.goal)
+        # from the goal cell's centre, where the cell distances end, to the goal itself
+        self._goal_offset = math.hypot(*(self.goal - graph.centres[self.goal_node]))
 
     def reachable(self, position: np.ndarray) -> bool:
         """Whether the goal can be reached from ``position`` through free cells."""
@@ -62,17 +64,17 @@ class Route:
         """
         p = np.asarray(position, np.float64)
         graph = self.graph
-        if math.hypot(*(self.goal - p)) <= 2.0 * graph.cell:
-            return float(math.hypot(*(self.goal - p)))
+        straight = float(math.hypot(*(self.goal - p)))
+        if straight <= 2.0 * graph.cell:
+            return straight
         nodes = graph.nodes_around(p)
         dist = self._dist[nodes]
         finite = np.isfinite(dist)
         if not finite.any():
-            return float(math.hypot(*(self.goal - p)))
+            return straight
         nodes, dist = nodes[finite], dist[finite]
         to_cell = np.hypot(*(graph.centres[nodes] - p).T)
-        from_goal_cell = math.hypot(*(self.goal - graph.centres[self.goal_node]))
-        return float((to_cell + dist).min() + from_goal_cell)
+        return float((to_cell + dist).min() + self._goal_offset)
 
     def waypoint(self, position: np.ndarray, lookahead: float, sight: float) -> np.ndarray:
         """The point to head for: ``lookahead`` metres toward the farthest point of the path within
@@ -219,10 +221,6 @@ class FreeSpaceGraph:
         block = self._node_index[max(r - 1, 0) : max(r + 2, 0), max(c - 1, 0) : max(c + 2, 0)].ravel()
         block = block[block >= 0]
         return block if len(block) else np.array([self.node_of(position)])
-
-    def centre(self, node: int) -> np.ndarray:
-        """The centre (x, y) in metres of a node's cell."""
-        return self.centres[node].copy()
 
     def _path_lengths(self, cost: np.ndarray, parent: np.ndarray) -> np.ndarray:
         """Metres along the cheapest paths (the costs include the inflation penalty); inf if unreachable."""
