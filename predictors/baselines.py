@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from predictors.protocol import LONG_TERM, Forecast, PredictionRequest
+from predictors.protocol import LONG_TERM, BasePredictor, Forecast, PredictionRequest
 
 #: Schöller et al.'s heading noise (degrees), from their released ``evaluate.py``.
 CVM_S_SIGMA_HEADING_DEG = 25.0
@@ -34,7 +34,7 @@ CVM_S_SIGMA_HEADING_DEG = 25.0
 CVM_S_SIGMA_LOG_SPEED = 0.0
 
 
-class _Baseline:
+class _Baseline(BasePredictor):
     """Shared window settings and request checks of the baselines."""
 
     _name = "baseline"
@@ -42,39 +42,9 @@ class _Baseline:
     def __init__(
         self, fps: float = LONG_TERM.fps, obs_len: int = LONG_TERM.obs_len, pred_len: int = LONG_TERM.pred_len
     ):
-        if not (math.isfinite(fps) and fps > 0):
-            raise ValueError(f"{self._name}: fps must be positive, got {fps}")
-        if int(obs_len) != obs_len or obs_len < 2:
-            raise ValueError(
-                f"{self._name}: obs_len must be an integer >= 2 (a velocity needs two), got {obs_len}"
-            )
-        if int(pred_len) != pred_len or pred_len < 1:
-            raise ValueError(f"{self._name}: pred_len must be an integer >= 1, got {pred_len}")
-        self._fps = float(fps)
-        self._obs_len = int(obs_len)
-        self._pred_len = int(pred_len)
+        super().__init__(fps, obs_len, pred_len)
         # (2 K_f,) step counts 1, 1, 2, 2, ..., K_f, K_f after the current position
         self._steps2 = np.repeat(np.arange(1, self._pred_len + 1, dtype=np.float64), 2)
-
-    @property
-    def name(self) -> str:
-        """Registry name."""
-        return self._name
-
-    @property
-    def fps(self) -> float:
-        """Steps per second of history and forecast."""
-        return self._fps
-
-    @property
-    def obs_len(self) -> int:
-        """K_p, observed steps including the current position."""
-        return self._obs_len
-
-    @property
-    def pred_len(self) -> int:
-        """K_f, forecast steps."""
-        return self._pred_len
 
     def _history(self, request: PredictionRequest, num_samples: int) -> np.ndarray:
         if int(num_samples) != num_samples or num_samples < 1:
@@ -90,9 +60,6 @@ class _Baseline:
         out *= self._steps2
         out += np.tile(last, (1, self._pred_len))[:, None, :]
         return out.reshape(velocity.shape[0], velocity.shape[1], self._pred_len, 2)
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(fps={self._fps:g}, obs_len={self._obs_len}, pred_len={self._pred_len})"
 
 
 class ConstantVelocity(_Baseline):
@@ -281,6 +248,7 @@ class Oracle(_Baseline):
     """Returns the request's recorded future, S copies: the upper bound of any predictor."""
 
     _name = "oracle"
+    reads_future = True
 
     def predict(
         self, request: PredictionRequest, num_samples: int, generator: np.random.Generator

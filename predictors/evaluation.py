@@ -20,14 +20,13 @@ from predictors.data import catalog
 from predictors.data.errors import DataNotFoundError
 from predictors.data.windows import Windows
 from predictors.metrics import MISS_THRESHOLDS, evaluate_forecast
-from predictors.protocol import LONG_TERM, SHORT_TERM, ForecastSetting, PredictionRequest, Predictor
+from predictors.protocol import SETTINGS, ForecastSetting, PredictionRequest, Predictor
 from predictors.registry import available_predictors, make_predictor
 
 log = logging.getLogger(__name__)
 
 #: Evaluation dataset -> the windows it reads (synthetic = the embedded plaza, no data needed).
 EVAL_DATASETS = {"sdd": "sdd-processed", "ind": "ind", "synthetic": "synthetic"}
-SETTINGS = {"long": LONG_TERM, "short": SHORT_TERM}
 METRICS = ("ade", "fde", "kde_nll", "miss_rate", "ade_m", "fde_m")
 
 
@@ -70,7 +69,7 @@ def load_eval_windows(config: EvalConfig, split: str | None = None) -> Windows:
 def build_predictor(config: EvalConfig) -> tuple[Predictor, dict]:
     """The predictor to evaluate and a note of how it was set up (fitted on which split, ...)."""
     name = config.predictor
-    if name not in available_predictors() and name != "dilong":
+    if name not in available_predictors():
         raise ValueError(f"unknown predictor {name!r}; available: {', '.join(available_predictors())}")
     setting = config.forecast_setting
     if name == "cv-sampled":
@@ -140,7 +139,7 @@ def forecast_windows(
     """
     rng = np.random.default_rng(seed)
     k_p = windows.obs_len
-    needs_context = bool(getattr(predictor, "needs_context", False))
+    needs_context = bool(predictor.needs_context)
     out = np.empty((len(windows), samples, windows.pred_len, 2))
     for rows in _batches(windows, batch_size, needs_context):
         context = None
@@ -153,7 +152,7 @@ def forecast_windows(
             neighbours=windows.neighbours[rows, :, :k_p].astype(np.float64),
             neighbour_mask=windows.neighbour_mask[rows, :, :k_p],
             context=context,
-            future=windows.fut[rows] if predictor.name == "oracle" else None,
+            future=windows.fut[rows] if predictor.reads_future else None,
         )
         out[rows] = predictor.predict(request, samples, rng).samples
         if progress is not None:
@@ -186,7 +185,7 @@ def evaluate(
     pixels = unit == "px"
     scale = 1.0 / windows.meters_per_pixel if pixels else np.ones(len(windows))
     per_seed = []
-    n_batches = len(_batches(windows, config.batch_size, bool(getattr(predictor, "needs_context", False))))
+    n_batches = len(_batches(windows, config.batch_size, bool(predictor.needs_context)))
     with tqdm(total=n_batches * config.seeds, desc=f"{predictor.name} {config.dataset} {config.setting}",
               disable=not progress, unit="batch") as bar:  # fmt: skip
         for seed in range(config.seeds):

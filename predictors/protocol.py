@@ -13,8 +13,10 @@ stays reproducible under ``reset(seed=...)``.
 
 from __future__ import annotations
 
+import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -46,6 +48,8 @@ class ForecastSetting:
 LONG_TERM = ForecastSetting("long", 1.0, 5, 30)
 #: The short-term protocol: 3.2 s observed (8 steps), 4.8 s forecast (12 steps), at 2.5 fps.
 SHORT_TERM = ForecastSetting("short", 2.5, 8, 12)
+#: The settings by name, as configs and the command line spell them.
+SETTINGS: dict[str, ForecastSetting] = {"long": LONG_TERM, "short": SHORT_TERM}
 
 
 @dataclass
@@ -188,25 +192,117 @@ class Forecast:
 class Predictor(Protocol):
     """A batched trajectory forecaster (metres, seconds); randomness only from ``generator``.
 
-    Optional: a predictor whose forecasts depend on more than its name and constructor arguments
-    (learned weights) exposes ``cache_identity: str``, which changes with them; the env's forecast
-    cache keys on it.
+    Besides its window (``name``, ``fps``, ``obs_len``, ``pred_len``) and ``predict``, a predictor
+    declares what its callers must give it and how its forecasts may be cached
+    (``needs_context``, ``reads_future``, ``cache_identity``). `BasePredictor` provides all of
+    these with the common defaults; a predictor that does not inherit it passes
+    ``isinstance(p, Predictor)`` when it defines every member itself.
     """
 
     @property
-    def name(self) -> str: ...
+    def name(self) -> str:
+        """Registry name."""
+        ...
 
     @property
-    def fps(self) -> float: ...
+    def fps(self) -> float:
+        """Steps per second of history and forecast."""
+        ...
 
     @property
-    def obs_len(self) -> int: ...
+    def obs_len(self) -> int:
+        """K_p, observed steps including the current position."""
+        ...
 
     @property
-    def pred_len(self) -> int: ...
+    def pred_len(self) -> int:
+        """K_f, forecast steps."""
+        ...
+
+    @property
+    def needs_context(self) -> bool:
+        """Whether ``predict`` reads ``PredictionRequest.context`` (the scene's semantic map).
+
+        Callers build a `SceneContext` only for such predictors, and batch windows of one scene.
+        """
+        ...
+
+    @property
+    def reads_future(self) -> bool:
+        """Whether ``predict`` needs ``PredictionRequest.future`` (the recorded future).
+
+        True only for oracles; callers pass the recorded future to such predictors and to no other.
+        """
+        ...
+
+    @property
+    def cache_identity(self) -> str | None:
+        """A string that changes whenever the forecasts' parameters do (e.g. a checkpoint's hash).
+
+        None: the registry name and constructor arguments identify the forecasts. Forecast caches
+        key on it.
+        """
+        ...
 
     def predict(
         self, request: PredictionRequest, num_samples: int, generator: np.random.Generator
     ) -> Forecast:
         """Return ``num_samples`` futures (A, S, K_f, 2) for every agent of ``request``."""
         ...
+
+
+class BasePredictor(ABC):
+    """The window settings and capability defaults of a `Predictor`; subclasses write ``predict``.
+
+    A subclass sets the class attribute ``_name`` (its registry name, also the prefix of the
+    constructor's error messages) and overrides ``needs_context``, ``reads_future`` or
+    ``cache_identity`` (class or instance attributes) where the defaults do not hold.
+    """
+
+    _name: ClassVar[str] = "predictor"
+    needs_context: bool = False
+    reads_future: bool = False
+    cache_identity: str | None = None
+
+    def __init__(self, fps: float, obs_len: int, pred_len: int):
+        """Validate and store the window: ``fps`` > 0, ``obs_len`` >= 2 (a velocity needs two)."""
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"{self._name}: fps must be positive, got {fps}")
+        if int(obs_len) != obs_len or obs_len < 2:
+            raise ValueError(
+                f"{self._name}: obs_len must be an integer >= 2 (a velocity needs two), got {obs_len}"
+            )
+        if int(pred_len) != pred_len or pred_len < 1:
+            raise ValueError(f"{self._name}: pred_len must be an integer >= 1, got {pred_len}")
+        self._fps = float(fps)
+        self._obs_len = int(obs_len)
+        self._pred_len = int(pred_len)
+
+    @property
+    def name(self) -> str:
+        """Registry name."""
+        return self._name
+
+    @property
+    def fps(self) -> float:
+        """Steps per second of history and forecast."""
+        return self._fps
+
+    @property
+    def obs_len(self) -> int:
+        """K_p, observed steps including the current position."""
+        return self._obs_len
+
+    @property
+    def pred_len(self) -> int:
+        """K_f, forecast steps."""
+        return self._pred_len
+
+    @abstractmethod
+    def predict(
+        self, request: PredictionRequest, num_samples: int, generator: np.random.Generator
+    ) -> Forecast:
+        """Return ``num_samples`` futures (A, S, K_f, 2) for every agent of ``request``."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(fps={self._fps:g}, obs_len={self._obs_len}, pred_len={self._pred_len})"

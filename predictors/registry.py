@@ -1,21 +1,17 @@
 """Predictors by name: ``make_predictor("cv-sampled", fps=2.5, obs_len=8, pred_len=12)``.
 
-The baselines are registered here. The Di-Long model registers itself as ``"dilong"`` from
-``predictors.dilong.serving``, which is imported lazily on first request so that importing the
-registry never pulls in torch or a checkpoint.
+The baselines and ``"dilong"`` are registered here. Di-Long's factory imports
+``predictors.dilong.serving`` only when it is called, so that importing the registry never pulls in
+torch or a checkpoint.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
 
 from predictors.baselines import ConstantVelocity, ConstantVelocitySampled, LinearFit, Oracle
 from predictors.protocol import ForecastSetting, Predictor
-
-#: The module that registers "dilong" when imported.
-DILONG_SERVING_MODULE = "predictors.dilong.serving"
 
 _FACTORIES: dict[str, Callable[..., Predictor]] = {}
 
@@ -32,35 +28,14 @@ def register_predictor(name: str, factory: Callable[..., Predictor], overwrite: 
 
 
 def available_predictors() -> list[str]:
-    """Names registered so far, sorted ("dilong" appears once its serving module is imported)."""
+    """Registered names, sorted."""
     return sorted(_FACTORIES)
-
-
-def _load_dilong() -> None:
-    try:
-        importlib.import_module(DILONG_SERVING_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name in {"predictors.dilong", DILONG_SERVING_MODULE}:
-            raise ValueError(
-                f"predictor 'dilong' is not available yet: {DILONG_SERVING_MODULE} does not exist. "
-                f"Available now: {', '.join(available_predictors())}"
-            ) from exc
-        raise
-    if "dilong" not in _FACTORIES:
-        raise ValueError(
-            f"predictor 'dilong' is not available: importing {DILONG_SERVING_MODULE} did not register it "
-            "(it should call predictors.registry.register_predictor('dilong', factory))"
-        )
 
 
 def make_predictor(name: str, setting: ForecastSetting | None = None, **kwargs: Any) -> Predictor:
     """Build a predictor by name; ``setting`` fills fps, obs_len and pred_len from a preset."""
-    if name == "dilong" and name not in _FACTORIES:
-        _load_dilong()
     if name not in _FACTORIES:
-        # 'dilong' is requestable before its lazy import has registered it
-        names = sorted({*available_predictors(), "dilong"})
-        raise ValueError(f"unknown predictor {name!r}; available: {', '.join(names)}")
+        raise ValueError(f"unknown predictor {name!r}; available: {', '.join(available_predictors())}")
     if setting is not None:
         clash = sorted({"fps", "obs_len", "pred_len"} & set(kwargs))
         if clash:
@@ -73,3 +48,13 @@ register_predictor("cv", ConstantVelocity)
 register_predictor("cv-sampled", ConstantVelocitySampled)
 register_predictor("linear", LinearFit)
 register_predictor("oracle", Oracle)
+
+
+def _make_dilong(**kwargs: Any) -> Predictor:
+    """Di-Long's student (`predictors.dilong.serving.DiLongPredictor`); imports torch when called."""
+    from predictors.dilong.serving import DiLongPredictor
+
+    return DiLongPredictor(**kwargs)
+
+
+register_predictor("dilong", _make_dilong)

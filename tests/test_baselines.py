@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -20,6 +22,7 @@ from predictors.metrics import displacement_errors
 from predictors.protocol import (
     LONG_TERM,
     SHORT_TERM,
+    BasePredictor,
     Forecast,
     PredictionRequest,
     Predictor,
@@ -63,6 +66,58 @@ def test_every_predictor_satisfies_the_protocol(name: str) -> None:
 
 def test_non_predictor_fails_the_protocol_check() -> None:
     assert not isinstance(object(), Predictor)
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_baselines_declare_their_capabilities(name: str) -> None:
+    p = make_predictor(name)
+    assert isinstance(p, BasePredictor)
+    assert p.needs_context is False
+    assert p.cache_identity is None
+    assert p.reads_future is (name == "oracle")
+
+
+class _DuckTyped:
+    """A third-party predictor that implements the protocol without inheriting `BasePredictor`."""
+
+    name = "duck"
+    fps = 1.0
+    obs_len = 5
+    pred_len = 30
+    needs_context = False
+    reads_future = False
+    cache_identity = None
+
+    def predict(self, request, num_samples, generator):  # pragma: no cover - never called
+        raise NotImplementedError
+
+
+def test_third_party_predictor_satisfies_the_protocol_without_the_base_class() -> None:
+    assert isinstance(_DuckTyped(), Predictor)
+    assert not isinstance(_DuckTyped(), BasePredictor)
+
+
+def test_base_predictor_validates_and_stores_the_window() -> None:
+    class Standing(BasePredictor):
+        _name = "standing"
+
+        def predict(self, request, num_samples, generator):
+            h = np.asarray(request.history, dtype=np.float64)
+            return Forecast(np.repeat(h[:, None, -1:], num_samples, axis=1).repeat(self.pred_len, axis=2))
+
+    p = Standing(2.5, 8, 12)
+    assert isinstance(p, Predictor)
+    assert (p.name, p.fps, p.obs_len, p.pred_len) == ("standing", 2.5, 8, 12)
+    assert (p.needs_context, p.reads_future, p.cache_identity) == (False, False, None)
+    assert repr(p) == "Standing(fps=2.5, obs_len=8, pred_len=12)"
+    with pytest.raises(ValueError, match="standing: fps must be positive"):
+        Standing(0.0, 8, 12)
+    with pytest.raises(ValueError, match="standing: obs_len must be an integer >= 2"):
+        Standing(1.0, 1, 12)
+    with pytest.raises(ValueError, match="standing: pred_len must be an integer >= 1"):
+        Standing(1.0, 8, 0)
+    with pytest.raises(TypeError):
+        BasePredictor(1.0, 5, 30)  # type: ignore[abstract]
 
 
 @pytest.mark.parametrize("name", BASELINES)
@@ -273,26 +328,38 @@ def test_available_predictors() -> None:
 
 
 def test_unknown_name_lists_available() -> None:
-    # the same list whether or not dilong's lazy import has run (the test order must not matter)
     expected = "unknown predictor 'nope'; available: cv, cv-sampled, dilong, linear, oracle$"
     with pytest.raises(ValueError, match=expected):
         make_predictor("nope")
-    make_predictor("dilong")  # registers it
-    with pytest.raises(ValueError, match=expected):
-        make_predictor("nope")
 
 
-def test_dilong_is_registered_lazily_and_needs_a_checkpoint(tmp_path) -> None:
-    # the registry imports predictors.dilong.serving on first request; without a shipped or
-    # given checkpoint the error says how to get one
+def test_importing_the_registry_lists_dilong_without_importing_torch() -> None:
+    code = (
+        "import sys\n"
+        "from predictors.registry import available_predictors\n"
+        "assert 'dilong' in available_predictors(), available_predictors()\n"
+        "heavy = sorted(m for m in ('torch', 'predictors.dilong.serving') if m in sys.modules)\n"
+        "assert not heavy, heavy\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_dilong_factory_builds_the_predictor_and_needs_a_checkpoint(tmp_path) -> None:
+    # the factory imports predictors.dilong.serving when called; without a shipped or given
+    # checkpoint the error says how to get one
     from predictors.dilong import serving
 
     if serving.DEFAULT_CHECKPOINT.is_file():
-        assert make_predictor("dilong").name == "dilong"
+        p = make_predictor("dilong")
+        assert isinstance(p, serving.DiLongPredictor)
+        assert isinstance(p, Predictor)
+        assert p.name == "dilong"
+        assert (p.needs_context, p.reads_future) == (True, False)
+        assert p.cache_identity is not None and p.cache_identity.startswith("sha256:")
     else:
         with pytest.raises(FileNotFoundError, match="dilong predict train"):
             make_predictor("dilong")
-    assert "dilong" in available_predictors()
     with pytest.raises(FileNotFoundError, match="check the path"):
         make_predictor("dilong", checkpoint=str(tmp_path / "nope.pt"))
 

@@ -335,11 +335,6 @@ class SceneMaps:
         self._loaders[scene_id] = lambda: None if labels is None else (labels, float(meters_per_pixel))
         self._forget(scene_id)
 
-    def add_loader(self, scene_id: str, loader: Callable[[], MapSource]) -> None:
-        """Register a scene whose map is read by ``loader`` on first use."""
-        self._loaders[scene_id] = loader
-        self._forget(scene_id)
-
     def _forget(self, scene_id: str) -> None:
         self._sources.pop(scene_id, None)
         for key in [k for k in self._modes if k[0] == scene_id]:
@@ -379,11 +374,6 @@ class SceneMaps:
             found = self.source(scene_id)
             self._modes[key] = None if found is None else mode_map(found[0], found[1], spec)
         return self._modes[key]
-
-    def preload(self, scene_ids: Iterable[str], spec: CropSpec) -> None:
-        """Compute the `ModeMap` of every scene now (e.g. before timing a training epoch)."""
-        for scene_id in dict.fromkeys(scene_ids):
-            self.mode_map(scene_id, spec)
 
 
 def _default_sdd_scales(root: Path) -> dict[str, float]:

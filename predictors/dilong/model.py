@@ -396,8 +396,3 @@ class DiLongNet(nn.Module):
             return future.view(b, s, c.pred_len, 2) + origin[:, None, None]
         finally:
             self.train(was_training)
-
-    def num_parameters(self, student_only: bool = False) -> int:
-        """Parameter count, of the whole net or of the student (what inference needs)."""
-        mods = [self.student_goal, self.student_temporal] if student_only else [self]
-        return sum(p.numel() for m in mods for p in m.parameters())

@@ -21,16 +21,16 @@ import torch
 
 from predictors.dilong.crops import SceneMaps, crop_batch, to_cells, to_meters
 from predictors.dilong.training import build_model, load_checkpoint
-from predictors.protocol import Forecast, PredictionRequest, SceneContext
-from predictors.registry import register_predictor
+from predictors.protocol import BasePredictor, Forecast, PredictionRequest, SceneContext
 
 #: The shipped long-term SDD checkpoint (trained with the ``cpu`` preset; see the README).
 DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "sdd_long_cpu.pt"
 
 
-class DiLongPredictor:
-    """Di-Long's student as a `Predictor` (metres in and out)."""
+class DiLongPredictor(BasePredictor):
+    """Di-Long's student as a `Predictor` (metres in and out); registered as ``"dilong"``."""
 
+    _name = "dilong"
     needs_context = True
 
     def __init__(
@@ -65,9 +65,8 @@ class DiLongPredictor:
         self.checkpoint = str(path)
         #: what forecast caches key on: the weights' content, whichever file they came from
         self.cache_identity = "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        self._fps = float(payload["fps"])
         cfg = self.net.config
-        self._obs_len, self._pred_len = int(cfg.obs_len), int(cfg.pred_len)
+        super().__init__(float(payload["fps"]), int(cfg.obs_len), int(cfg.pred_len))
         asked = (fps, obs_len, pred_len)
         have = (self._fps, self._obs_len, self._pred_len)
         for name, want, got in zip(("fps", "obs_len", "pred_len"), asked, have, strict=True):
@@ -81,22 +80,6 @@ class DiLongPredictor:
         self.batch_size = batch_size
         self._maps = SceneMaps()
         self._known: set[str] = set()
-
-    @property
-    def name(self) -> str:
-        return "dilong"
-
-    @property
-    def fps(self) -> float:
-        return self._fps
-
-    @property
-    def obs_len(self) -> int:
-        return self._obs_len
-
-    @property
-    def pred_len(self) -> int:
-        return self._pred_len
 
     def __repr__(self) -> str:
         return f"DiLongPredictor({self.checkpoint!r}, fps={self._fps:g}, {self._obs_len}+{self._pred_len})"
@@ -180,10 +163,3 @@ class DiLongPredictor:
             cells = self.net.predict(batch, num_samples, torch_gen).numpy().astype(np.float64)
             out[sl] = to_meters(cells, centres, self.spec)
         return out
-
-
-def _factory(**kwargs) -> DiLongPredictor:
-    return DiLongPredictor(**kwargs)
-
-
-register_predictor("dilong", _factory, overwrite=True)
