@@ -100,7 +100,7 @@ def eval_env_config(
     config = merge_config(merge_config(DEFAULT_CONFIG, config), overrides or {})
     if trained_policy is not None:
         # a trained policy sees observations shaped as in training: take its run's env overrides
-        from agents.training import trained_env_overrides
+        from agents.sb3_policy import trained_env_overrides
 
         config = merge_config(config, trained_env_overrides(trained_policy))
     return config

@@ -38,7 +38,6 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 ROBOT_DIM = 7  # goal offset (2), goal distance, velocity (2), cos/sin heading
-AGENT_DIM = 10  # offset (2), velocity (2), class one-hot (6)
 REQUIRED_KEYS = ("robot", "agents", "agents_mask")
 FORECAST_KEYS = ("forecast", "forecast_weights")
 OBSTACLE_KEY = "obstacles"

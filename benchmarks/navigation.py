@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.machine import describe_machine, machine_info, save_figure, write_results
-from dilong_env.tables import format_table
+from predictors.tables import format_table
 
 NAME = "navigation"
 DEFAULT_MANIFESTS = ("sdd-test", "sdd-test-random", "plaza-5")
@@ -102,7 +102,8 @@ def planner_rows(quick: bool) -> list[Row]:
 
 def trained_row(label: str, path: str) -> Row:
     """A row for a trained SB3 model; its forecast is the one of its training run."""
-    from agents.training import FORECASTS, trained_run_config
+    from agents.sb3_policy import trained_run_config
+    from agents.train_config import FORECASTS
 
     run = trained_run_config(path)  # FileNotFoundError when absent
     if run is None:
@@ -201,13 +202,9 @@ def cap_episodes(episodes: Sequence[Any], n: int | None) -> list[Any]:
 
 
 def _policy(row: Row) -> Any:
-    from agents.planners import make_policy
+    from agents.policies import resolve_policy
 
-    if row.path is None:
-        return make_policy(row.agent)
-    from agents.training import SB3Policy
-
-    return SB3Policy.from_path(row.path, name=row.label)
+    return resolve_policy(row.agent) if row.path is None else resolve_policy(row.path, name=row.label)
 
 
 def run_row(

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 import torch as th
 
+from agents.envs import ENV_NAME, build_vec_env, make_env_config
 from agents.pretrain import _discounted, _mean_and_value, clone, collect_demonstrations, imitate
-from agents.training import ENV_NAME, TrainConfig, build_model, make_env_config, make_vec_env
+from agents.train import build_model
+from agents.train_config import TrainConfig
 
 FAST_ENV = {"forecast": {"cache": False}, "episode": {"max_time": 12.0}}
 TINY = {"features_dim": 16, "robot_dim": 8, "agent_dim": 8, "forecast_dim": 8, "net_arch": [16]}
@@ -46,7 +48,7 @@ def test_cloning_fits_the_planner_and_keeps_the_exploration_noise() -> None:
     env = _env(config)
     demos = collect_demonstrations(env, "goal", steps=200, gamma=config.gamma, seed=0, progress=False)
     env.close()
-    venv = make_vec_env(make_env_config(config, ["synthetic:plaza"]))
+    venv = build_vec_env(make_env_config(config, ["synthetic:plaza"]))
     model = build_model(config, venv)
     obs = {k: th.as_tensor(v) for k, v in demos.observations.items()}
 
@@ -78,7 +80,7 @@ def test_bc_teacher_is_validated() -> None:
 def test_dagger_rounds_aggregate_learner_driven_states() -> None:
     config = TrainConfig(forecast="none", env_config=FAST_ENV, log_std_init=-1.0, **TINY)
     env = _env(config)
-    venv = make_vec_env(make_env_config(config, ["synthetic:plaza"]))
+    venv = build_vec_env(make_env_config(config, ["synthetic:plaza"]))
     model = build_model(config, venv)
 
     demos, log = imitate(
@@ -92,7 +94,7 @@ def test_dagger_rounds_aggregate_learner_driven_states() -> None:
 
 
 def test_training_with_imitation_records_it(tmp_path) -> None:
-    from agents.training import train
+    from agents.train import train
 
     config = TrainConfig(
         forecast="none", env_config=FAST_ENV, total_steps=64, n_steps=32, batch_size=16, n_epochs=1,

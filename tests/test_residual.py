@@ -8,9 +8,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from agents.envs import ENV_NAME
 from agents.planners import make_policy
 from agents.residual import ResidualAction, ResidualController, compose_action
-from agents.training import ENV_NAME, SB3Policy, TrainConfig, train
+from agents.sb3_policy import SB3Policy
+from agents.train import train
+from agents.train_config import TrainConfig
 
 FAST_ENV = {"forecast": {"cache": False}, "episode": {"max_time": 12.0}}
 TINY = {"features_dim": 16, "robot_dim": 8, "agent_dim": 8, "forecast_dim": 8, "net_arch": [16]}
@@ -47,7 +50,7 @@ def test_residual_moves_the_robot_off_the_planner() -> None:
     obs, _ = env.reset(seed=0)
     base = env.controller.base_action(obs)
     env.step(-np.sign(base).astype(np.float32))  # the opposite corner of the action box
-    velocity = env.unwrapped._robot_vel
+    velocity = env.unwrapped.episode_state.robot_vel
     assert float(velocity @ base) < 0.0  # it now moves against the planner's direction
 
 

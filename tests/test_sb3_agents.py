@@ -11,23 +11,16 @@ import torch as th
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from agents.envs import ENV_NAME, ManifestEpisodes, build_vec_env, generate_eval_episodes, make_env_config
 from agents.features import CrowdFeaturesExtractor, infer_crowd_shapes
-from agents.training import (
-    ENV_NAME,
-    ManifestEpisodes,
-    SB3Policy,
-    TrainConfig,
-    build_model,
-    generate_eval_episodes,
-    load_policy,
-    make_env_config,
-    make_vec_env,
-    scene_split,
-    train,
-)
+from agents.policies import resolve_policy
+from agents.sb3_policy import SB3Policy, load_policy
+from agents.train import build_model, train
+from agents.train_config import TrainConfig
 from dilong_env.config import DEFAULT_CONFIG, merge_config
 from dilong_env.episodes import read_manifest
 from dilong_env.observations import make_observation_type
+from predictors.data import catalog
 
 # no forecast cache on disk, short episodes: keeps every env here fast and side-effect free
 FAST_ENV = {"forecast": {"cache": False}, "episode": {"max_time": 12.0}}
@@ -164,7 +157,7 @@ def test_manifest_episodes_cycle_in_order() -> None:
 
 
 def test_train_config_validation_and_split() -> None:
-    assert scene_split("synthetic") == (["synthetic:plaza"], ["synthetic:plaza-5"])
+    assert catalog.scene_split("synthetic") == (["synthetic:plaza"], ["synthetic:plaza-5"])
     with pytest.raises(ValueError, match="algo"):
         TrainConfig(algo="dqn")
     with pytest.raises(ValueError, match="env_config may not set"):
@@ -240,13 +233,34 @@ def test_sb3_policy_runs_through_the_evaluator(ppo_run) -> None:
     assert records[0]["policy"] == "ppo-cv" and records[0]["steps"] > 0
 
 
+def test_resolve_policy_names_a_planner_or_a_trained_run(ppo_run, tmp_path) -> None:
+    assert resolve_policy("goal").name == "goal"
+    trained = resolve_policy(str(ppo_run))
+    assert isinstance(trained, SB3Policy) and trained.name == "ppo-cv"
+    assert resolve_policy(str(ppo_run / "best" / "best_model.zip"), name="best").name == "best"
+    with pytest.raises(ValueError, match=r"unknown policy 'astar'.*run folder or a model \.zip"):
+        resolve_policy("astar")
+    with pytest.raises(FileNotFoundError, match=r"'missing\.zip' does not exist"):
+        resolve_policy("missing.zip")
+    with pytest.raises(FileNotFoundError, match=r"holds no model\.zip"):
+        resolve_policy(str(tmp_path))
+
+
+def test_expand_scenes_keeps_order_and_drops_duplicates() -> None:
+    assert catalog.expand_scenes(["synthetic:plaza-5", "synthetic:plaza*"]) == [
+        "synthetic:plaza-5",
+        *[s for s in catalog.list_scenes("synthetic") if s != "synthetic:plaza-5"],
+    ]
+    assert catalog.expand_scenes("synthetic:plaza") == ["synthetic:plaza"]
+
+
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_saved_model_reloads_with_identical_actions(algo: str, tmp_path) -> None:
     config = TrainConfig(
         algo=algo, n_steps=32, batch_size=16, n_epochs=1, learning_starts=16, env_config=FAST_ENV, **TINY
     )
     env_config = make_env_config(config, ["synthetic:plaza"])
-    venv = make_vec_env(env_config, 1)
+    venv = build_vec_env(env_config, 1)
     model = build_model(config, venv)
     model.set_logger(configure(str(tmp_path / "logs"), ["csv"]))  # SB3's default logs into /tmp/SB3-*
     model.learn(48)
@@ -279,7 +293,7 @@ def test_kinematics_policy_accepts_forecast_observations() -> None:
 
 def test_subprocess_vec_env_with_forkserver() -> None:
     config = TrainConfig(forecast="none", env_config=FAST_ENV)
-    venv = make_vec_env(make_env_config(config, ["synthetic:plaza"]), 2, start_method="forkserver")
+    venv = build_vec_env(make_env_config(config, ["synthetic:plaza"]), 2, start_method="forkserver")
     try:
         venv.seed(0)
         obs = venv.reset()

@@ -270,3 +270,45 @@ def load_windows(
     if not parts:
         raise DataNotFoundError(f"no {setting}-term windows in the {split} split of {dataset}", chosen)
     return concatenate(parts)
+
+
+# --------------------------------------------------------------------------- scene lists and splits
+#: Held-apart evaluation scene of the embedded dataset (plaza seed 5, the synthetic test "video").
+SYNTHETIC_EVAL_SCENE = "synthetic:plaza-5"
+
+
+def expand_scenes(
+    patterns: str | list[str] | tuple[str, ...], data_root: str | Path | None = None
+) -> list[str]:
+    """Scene ids matched by one id / glob or a list of them, in order, without duplicates."""
+    if isinstance(patterns, str):
+        patterns = [patterns]
+    out: list[str] = []
+    for pattern in patterns:
+        out += [s for s in expand_scene_pattern(pattern, data_root) if s not in out]
+    return out
+
+
+def scene_split(dataset: str, data_root: str | Path | None = None) -> tuple[list[str], list[str]]:
+    """Default (train, eval) scene ids of a dataset, split by video so they never overlap.
+
+    ``synthetic``: ``plaza`` / ``plaza-5`` (another seed of the generator, i.e. another "video");
+    ``sdd``: the TrajNet training videos under the data root / its test videos (`SDD_TEST_VIDEOS`);
+    ``ind``: recordings 07+ / 00-06 (`IND_TEST_RECORDINGS`). Other datasets have no default.
+    """
+    if dataset == "synthetic":
+        return ["synthetic:plaza"], [SYNTHETIC_EVAL_SCENE]
+    if dataset == "sdd":
+        spec = SplitSpec(test=SDD_TEST_VIDEOS, val_fraction=0.0)
+    elif dataset == "ind":
+        spec = SplitSpec(test=IND_TEST_RECORDINGS, val_fraction=0.0)
+    else:
+        raise ValueError(f"no default train/eval split for dataset {dataset!r}; pass eval_scenes explicitly")
+    ids = list_scenes(dataset, data_root)
+    train, test = spec.select(ids, "train"), spec.select(ids, "test")
+    if not train or not test:
+        raise ValueError(
+            f"{dataset}: the default split needs training and test scenes under the data root; "
+            f"found {len(train)} train and {len(test)} test"
+        )
+    return train, test

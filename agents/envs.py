@@ -1,0 +1,136 @@
+"""The envs of a training run: env configs, the evaluation manifest, wrappers and the vec env.
+
+`make_env_config` turns a `TrainConfig` and scene ids into a full env config; `build_vec_env`
+stacks copies of `DiLongCrowd-v0` (``SubprocVecEnv`` for n_envs > 1, else ``DummyVecEnv``; both
+under ``VecMonitor``), optionally replaying a fixed episode manifest in order (`ManifestEpisodes`)
+or wrapping a residual planner (`agents.residual.ResidualAction`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper, VecMonitor
+
+from agents.residual import ResidualAction
+from agents.train_config import FORECASTS, TrainConfig
+from dilong_env import ENV_ID
+from dilong_env.config import DEFAULT_CONFIG, merge_config, validate_config
+from dilong_env.episodes import Episode, read_manifest
+from predictors.data import catalog
+
+ENV_NAME = f"dilong_env:{ENV_ID}"
+
+
+# --------------------------------------------------------------------------- scenes and env configs
+def default_eval_scenes(scenes: list[str], data_root: str | Path | None = None) -> list[str]:
+    """The held-apart evaluation scenes for training scenes of one dataset (`catalog.scene_split`)."""
+    datasets = {s.split(":", 1)[0] for s in scenes}
+    if len(datasets) != 1:
+        raise ValueError(f"training scenes mix datasets {sorted(datasets)}; pass eval_scenes explicitly")
+    return catalog.scene_split(datasets.pop(), data_root)[1]
+
+
+def make_env_config(config: TrainConfig, scenes: list[str]) -> dict[str, Any]:
+    """The full, validated env config of a run for the given scenes."""
+    predictor, obs_type = FORECASTS[config.forecast]
+    owned = {
+        "scene": list(scenes),
+        "data_root": config.data_root,
+        "predictor": predictor,
+        "observation": {"type": obs_type},
+    }
+    env_config = merge_config(merge_config(DEFAULT_CONFIG, config.env_config), owned)
+    validate_config(env_config)
+    return env_config
+
+
+def generate_eval_episodes(env_config: dict[str, Any], n: int, seed: int) -> list[Episode]:
+    """``n`` episodes drawn with ``seed`` from the env config's scenes and episode protocol."""
+    from dilong_env.env import DiLongCrowdEnv
+
+    # the predictor does not affect where episodes start, so skip building forecasts
+    cfg = merge_config(env_config, {"predictor": "none", "observation": {"type": "kinematics"}})
+    env = DiLongCrowdEnv(config=cfg)
+    rng = np.random.default_rng(seed)
+    episodes = [dataclasses.replace(env.sample_episode(rng), seed=seed) for _ in range(n)]
+    env.close()
+    return episodes
+
+
+# --------------------------------------------------------------------------- env wrappers
+class ManifestEpisodes(gym.Wrapper):
+    """Replays a fixed list of episodes in order on each reset, cycling; an explicit episode option wins."""
+
+    def __init__(self, env: gym.Env, episodes: list[Episode] | list[dict] | str | Path):
+        super().__init__(env)
+        if isinstance(episodes, str | Path):
+            episodes = read_manifest(episodes)
+        self.episodes = [e if isinstance(e, Episode) else Episode.from_dict(e) for e in episodes]
+        if not self.episodes:
+            raise ValueError("ManifestEpisodes needs at least one episode")
+        self.cursor = 0  # index of the episode the next reset plays
+
+    def rewind(self) -> None:
+        """Start again from the first episode at the next reset."""
+        self.cursor = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        options = dict(options or {})
+        if options.get("episode") is None:
+            options["episode"] = self.episodes[self.cursor]
+            self.cursor = (self.cursor + 1) % len(self.episodes)
+        return self.env.reset(seed=seed, options=options)
+
+
+class VecSuccessInfo(VecEnvWrapper):
+    """Copies the env's final ``success`` into ``is_success``, which SB3 logs as the success rate."""
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> Any:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for info in infos:
+            if "success" in info:
+                info["is_success"] = bool(info["success"])
+        return obs, rewards, dones, infos
+
+
+def build_vec_env(
+    env_config: dict[str, Any],
+    n_envs: int = 1,
+    start_method: str = "forkserver",
+    episodes: list[Episode] | None = None,
+    residual: str | None = None,
+    residual_scale: float = 1.0,
+) -> VecEnv:
+    """``VecMonitor`` over ``n_envs`` copies of the env (subprocesses when n_envs > 1).
+
+    ``episodes`` replays a manifest in order (`ManifestEpisodes`); ``residual`` names the planner
+    whose action the policy's action corrects (`agents.residual.ResidualAction`).
+    """
+    if episodes is None and residual is None:
+        # gym.make by reference keeps the worker's pickle small and free of this module
+        fns = [functools.partial(gym.make, ENV_NAME, config=env_config) for _ in range(n_envs)]
+    else:
+        make = functools.partial(_wrapped_env, env_config, episodes, residual, residual_scale)
+        fns = [make] * n_envs
+    venv = SubprocVecEnv(fns, start_method=start_method) if n_envs > 1 else DummyVecEnv(fns)
+    return VecMonitor(VecSuccessInfo(venv))
+
+
+def _wrapped_env(
+    env_config: dict[str, Any], episodes: list[Episode] | None, residual: str | None, residual_scale: float
+) -> gym.Env:
+    env = gym.make(ENV_NAME, config=env_config)
+    if episodes is not None:
+        env = ManifestEpisodes(env, episodes)
+    if residual is not None:
+        env = ResidualAction(env, residual, residual_scale)
+    return env

@@ -1,0 +1,123 @@
+"""Saved SB3 runs: load a trained model and run it through the planners' evaluator.
+
+A model is given by its run folder (``<run>/model.zip``) or a ``.zip`` (the final model,
+``best/best_model.zip`` or a checkpoint); the run's ``train_config.json`` beside it (or one folder
+up) names the algorithm, forecast and residual planner. `SB3Policy` adapts a loaded model to the
+planners' ``reset(env)`` / ``act(obs, env)`` interface; `trained_env_overrides` gives the
+observation, action and guidance settings an evaluation env must share with training.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from agents.residual import ResidualController
+from agents.train_config import ALGOS
+
+
+def _model_path(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.zip"
+    if not path.is_file():
+        raise FileNotFoundError(f"no SB3 model at {path} (expected a run folder or a .zip)")
+    return path
+
+
+def _run_config(model_path: Path) -> dict[str, Any] | None:
+    """train_config.json of a model's run (its folder, or the parent for best/ and checkpoints/)."""
+    for folder in (model_path.parent, model_path.parent.parent):
+        candidate = folder / "train_config.json"
+        if candidate.is_file():
+            return json.loads(candidate.read_text())
+    return None
+
+
+def _algo_of(model_path: Path) -> str:
+    run = _run_config(model_path)
+    if run is not None:
+        return run["config"]["algo"]
+    with zipfile.ZipFile(model_path) as zf:
+        data = json.loads(zf.read("data"))
+    module = data.get("policy_class", {}).get("__module__", "")
+    return "sac" if ".sac." in module else "ppo"
+
+
+def trained_run_config(path: str | Path) -> dict[str, Any] | None:
+    """The training `TrainConfig` (as saved) of a model given by run folder or .zip; None if not saved."""
+    run = _run_config(_model_path(path))
+    return None if run is None else run.get("config")
+
+
+def trained_env_overrides(path: str | Path) -> dict[str, Any]:
+    """The observation, action and guidance overrides a trained model's run used (so eval envs match it)."""
+    run = _run_config(_model_path(path)) or {}
+    trained = run.get("config", {}).get("env_config", {})
+    return {k: v for k, v in trained.items() if k in ("observation", "action", "guidance")}
+
+
+def load_policy(path: str | Path, device: str = "auto") -> BaseAlgorithm:
+    """Load a trained model from a run folder or a .zip (the algorithm is read from the run)."""
+    model_path = _model_path(path)
+    return ALGOS[_algo_of(model_path)].load(model_path, device=device)
+
+
+class SB3Policy:
+    """Adapter that runs an SB3 model through the planners' evaluator (``reset(env)``, ``act(obs, env)``)."""
+
+    def __init__(
+        self,
+        model: BaseAlgorithm,
+        name: str = "sb3",
+        deterministic: bool = True,
+        residual: str | None = None,
+        residual_scale: float = 1.0,
+    ):
+        self.model = model
+        self.name = name
+        self.deterministic = deterministic
+        self.keys = list(model.observation_space.spaces)
+        # a residual policy's output is a correction to this planner's action (agents.residual)
+        self.residual = None if residual is None else ResidualController(residual, residual_scale)
+
+    @classmethod
+    def from_path(cls, path: str | Path, name: str | None = None, device: str = "auto") -> SB3Policy:
+        """Load a run folder or .zip; the name defaults to ``<algo>-<forecast>`` of its run."""
+        model_path = _model_path(path)
+        run = _run_config(model_path)
+        config = run["config"] if run else {}
+        if name is None:
+            name = f"{config['algo']}-{config['forecast']}" if run else model_path.stem
+        return cls(
+            load_policy(model_path, device=device),
+            name=name,
+            residual=config.get("residual"),
+            residual_scale=config.get("residual_scale", 1.0),
+        )
+
+    def reset(self, env: gym.Env) -> None:
+        """Check that ``env`` gives the observation keys and shapes the model was trained on."""
+        space = env.observation_space.spaces
+        wrong = [
+            k for k in self.keys if k not in space or space[k].shape != self.model.observation_space[k].shape
+        ]
+        if wrong:
+            expected = {k: self.model.observation_space[k].shape for k in wrong}
+            given = {k: space[k].shape for k in space}
+            raise ValueError(f"policy {self.name!r} expects observation shapes {expected}; env gives {given}")
+        if self.residual is not None:
+            self.residual.reset(env)
+
+    def act(self, obs: dict[str, np.ndarray], env: gym.Env | None = None) -> np.ndarray:
+        """The model's action for one observation (keys the model lacks, e.g. forecasts, are dropped)."""
+        action, _ = self.model.predict({k: obs[k] for k in self.keys}, deterministic=self.deterministic)
+        if self.residual is not None:
+            return self.residual.action(obs, action)
+        return np.asarray(action, np.float32)

@@ -1,0 +1,158 @@
+"""`TrainConfig`: everything a training run of `agents.train` depends on, and its checks.
+
+A config names the algorithm (`ALGOS`), the forecast the policy observes (`FORECASTS`), the
+training and evaluation scenes, the network sizes, optional imitation (`agents.pretrain`) or
+residual RL (`agents.residual`) and the SB3 hyperparameters; it is saved as ``train_config.json``
+in the run folder and read back with `TrainConfig.from_dict`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from agents.planners import POLICIES
+
+ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+#: TrainConfig.forecast -> (env predictor, observation type).
+FORECASTS: dict[str, tuple[str, str]] = {
+    "none": ("none", "kinematics"),
+    "cv": ("cv", "forecast"),
+    "cv-sampled": ("cv-sampled", "forecast"),
+    "oracle": ("oracle", "forecast"),
+    "dilong": ("dilong", "forecast"),
+}
+#: Env config keys TrainConfig sets itself (so env_config may not override them).
+OWNED_KEYS = ("scene", "data_root", "predictor")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved as ``train_config.json`` in the run folder."""
+
+    algo: str = "ppo"  # "ppo" or "sac"
+    forecast: str = "cv"  # "none" (kinematics observation), "cv", "cv-sampled", "oracle", "dilong"
+    scenes: list[str] = field(default_factory=lambda: ["synthetic:plaza"])  # scene ids or globs
+    eval_scenes: list[str] | None = None  # None = the default held-apart scenes (catalog.scene_split)
+    eval_episodes: str | None = None  # manifest path; None = generated from eval_scenes
+    n_eval_episodes: int = 10  # episodes of a generated eval manifest
+    eval_seed: int = 0  # seed of a generated eval manifest (fixed across training seeds)
+    eval_freq: int = 20_000  # env steps (all envs together) between evaluations; 0 = none
+    checkpoint_freq: int = 50_000  # env steps between checkpoints; 0 = none
+    allow_eval_overlap: bool = False  # permit evaluation scenes that are also training scenes
+    n_envs: int = 1  # parallel training envs (SubprocVecEnv when > 1)
+    start_method: str = "forkserver"  # SubprocVecEnv start method: "forkserver" or "spawn"
+    total_steps: int = 200_000  # env steps (PPO rounds up to a whole rollout)
+    seed: int = 0
+    out: str | None = None  # run folder; None = runs/<algo>-<forecast>-seed<seed>
+    features_dim: int = 128  # CrowdFeaturesExtractor output width
+    robot_dim: int = 64  # robot-state MLP width
+    agent_dim: int = 64  # per-agent encoder width
+    forecast_dim: int = 32  # forecast-trajectory MLP width
+    obstacle_dim: int = 32  # range-scan MLP width
+    net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
+    log_std_init: float = 0.0  # initial log std of the Gaussian policy (in [-1, 1] action units)
+    # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
+    # env steps per round (extra to total_steps), DAgger rounds after plain cloning, fit epochs
+    bc_teacher: str | None = None
+    bc_steps: int = 10_000
+    bc_rounds: int = 0
+    bc_epochs: int = 60
+    # residual RL (agents.residual): the planner whose action the policy corrects (None = the policy
+    # acts alone) and the residual's scale in [-1, 1] action units
+    residual: str | None = None
+    residual_scale: float = 1.0
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    n_steps: int = 512  # PPO: rollout length per env
+    batch_size: int = 128  # PPO minibatch / SAC batch
+    n_epochs: int = 10  # PPO: epochs per rollout
+    buffer_size: int = 50_000  # SAC replay size (a forecast observation is ~10 kB, stored twice)
+    learning_starts: int = 1_000  # SAC: random steps before learning
+    env_config: dict[str, Any] = field(default_factory=dict)  # overrides of DEFAULT_CONFIG
+    data_root: str | None = None  # None = $DILONG_DATA_ROOT (the embedded scene needs none)
+    device: str = "auto"
+    torch_threads: int | None = 1  # torch CPU threads during train(); None = leave torch's setting
+    verbose: int = 0  # SB3 verbosity (1 = stdout logging)
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {sorted(ALGOS)}, got {self.algo!r}")
+        if self.forecast not in FORECASTS:
+            raise ValueError(f"forecast must be one of {sorted(FORECASTS)}, got {self.forecast!r}")
+        if isinstance(self.scenes, str):
+            self.scenes = [self.scenes]
+        if isinstance(self.eval_scenes, str):
+            self.eval_scenes = [self.eval_scenes]
+        if not self.scenes:
+            raise ValueError("scenes must name at least one scene id or glob")
+        if self.start_method not in ("forkserver", "spawn"):
+            raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {self.start_method!r}")
+        if self.bc_teacher is not None and self.bc_teacher not in POLICIES:
+            raise ValueError(f"bc_teacher must be None or one of {sorted(POLICIES)}, got {self.bc_teacher!r}")
+        if self.residual is not None and self.residual not in POLICIES:
+            raise ValueError(f"residual must be None or one of {sorted(POLICIES)}, got {self.residual!r}")
+        if not self.residual_scale > 0:
+            raise ValueError(f"residual_scale must be positive, got {self.residual_scale!r}")
+        if self.residual is not None and self.bc_teacher is not None:
+            raise ValueError(
+                "bc_teacher and residual cannot be combined: imitation fits the policy's action, a "
+                "residual policy's action is a correction to its planner"
+            )
+        counts = ("n_envs", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs")
+        if self.bc_rounds < 0:
+            raise ValueError(f"bc_rounds must be at least 0, got {self.bc_rounds}")
+        for name in (*counts, "bc_steps", "bc_epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ValueError(f"torch_threads must be None or at least 1, got {self.torch_threads}")
+        clash = sorted(set(OWNED_KEYS) & set(self.env_config))
+        if clash:
+            raise ValueError(
+                f"env_config may not set {clash}: use TrainConfig.scenes, .data_root and .forecast instead"
+            )
+        obs_type = self.env_config.get("observation", {}).get("type")
+        if obs_type is not None and obs_type != FORECASTS[self.forecast][1]:
+            raise ValueError(
+                f"env_config observation.type {obs_type!r} contradicts forecast {self.forecast!r} "
+                f"(which implies {FORECASTS[self.forecast][1]!r})"
+            )
+
+    @property
+    def run_dir(self) -> Path:
+        """The run folder (``out`` or the default name)."""
+        return Path(self.out) if self.out else Path("runs") / f"{self.algo}-{self.forecast}-seed{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as plain JSON-ready data (what ``train_config.json`` holds under "config")."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """A config from (partial) saved data; unknown keys and wrongly typed values fail by name."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys {unknown}; known: {sorted(fields)}")
+        for name, value in data.items():
+            default = fields[name].default
+            if value is None or default is dataclasses.MISSING or default is None:
+                continue
+            # a JSON override of the wrong type must fail here, by name, not deep inside SB3
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            expected = type(default)
+            ok = {
+                bool: isinstance(value, bool),
+                int: number and isinstance(value, int),
+                float: number,
+                str: isinstance(value, str),
+            }.get(expected, True)
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} must be of type {expected.__name__}, got {value!r}")
+        return cls(**data)
