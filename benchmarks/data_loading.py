@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.machine import peak_rss_mb
 from predictors.atomic import atomic_write_json
 
 TARGETS_S = {"cold": 20.0, "warm": 1.0}
@@ -49,7 +49,7 @@ def load_everything(data_root: Path, cache_dir: Path) -> dict:
 
 def _phase(args: argparse.Namespace) -> int:
     result = load_everything(Path(args.data_root), Path(args.cache_dir))
-    result["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["max_rss_mb"] = peak_rss_mb()
     print(json.dumps(result))
     return 0
 

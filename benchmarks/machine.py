@@ -62,10 +62,23 @@ def describe_machine(info: dict[str, Any]) -> str:
     )
 
 
-def peak_rss_mb() -> float:
-    """Max resident set size of this process so far, MB (Linux reports KiB, macOS bytes)."""
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / 2**20 if sys.platform == "darwin" else rss / 1024
+def peak_rss_mb(pid: int | None = None) -> float | None:
+    """Peak resident set size, MB: of this process (``pid`` None), or of the live process ``pid``.
+
+    This process: ``getrusage``'s ``ru_maxrss``, which Linux reports in KiB and macOS in bytes.
+    Another process: its ``VmHWM`` in ``/proc/<pid>/status`` (KiB); None where that is unknown
+    (not Linux, or the process is gone).
+    """
+    if pid is None:
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return rss / 2**20 if sys.platform == "darwin" else rss / 1024
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def write_results(out: Path, name: str, payload: dict[str, Any], markdown: str) -> Path:

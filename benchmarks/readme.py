@@ -48,7 +48,9 @@ def load_payloads(results: Path) -> dict[str, dict[str, Any]]:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path} is not valid JSON ({exc}); rerun the benchmark") from None
         if not isinstance(payload, dict) or payload.get("benchmark") != name:
-            raise ValueError(f"{path} does not say benchmark {name!r}: not written by benchmarks/{name}.py?")
+            raise ValueError(
+                f"{path} does not say benchmark {name!r}: not written by python -m benchmarks.{name}?"
+            )
         found[name] = payload
     return found
 
