@@ -208,3 +208,31 @@ def read_manifest(path: str | Path) -> list[Episode]:
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: 'episodes' must be a non-empty list")
     return [Episode.from_dict(e, where=f"{path}: episode {i}") for i, e in enumerate(entries)]
+
+
+class ReplayWithFreeStartGoal:
+    """A view of a scene's replay that hides pedestrians whose start or goal has no room for the robot.
+
+    `replace_episodes` reads only ``agent_ids``, ``spans``, ``t_end``, ``labels`` and
+    ``positions_at``; hidden pedestrians are relabelled ``"blocked"`` so it skips them.
+    """
+
+    def __init__(self, replay, free_space: np.ndarray, meters_per_pixel: float):
+        self.agent_ids = replay.agent_ids
+        self.spans = replay.spans
+        self.t_end = replay.t_end
+        self._replay = replay
+        labels = np.asarray(replay.labels).copy()
+        for i in np.flatnonzero(labels == PEDESTRIAN):
+            pos, valid = replay.positions_at(np.array([i]), np.asarray(self.spans[i], np.float64))
+            if not valid.all() or not all(_is_free(free_space, p, meters_per_pixel) for p in pos[0]):
+                labels[i] = "blocked"
+        self.labels = labels
+
+    def positions_at(self, idx: np.ndarray, times: np.ndarray):
+        return self._replay.positions_at(idx, times)
+
+
+def _is_free(free: np.ndarray, xy: np.ndarray, mpp: float) -> bool:
+    col, row = int(xy[0] / mpp), int(xy[1] / mpp)
+    return 0 <= row < free.shape[0] and 0 <= col < free.shape[1] and bool(free[row, col])

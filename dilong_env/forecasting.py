@@ -68,6 +68,86 @@ class ForecastSet:
         return cls(time, np.zeros(0, np.int64), np.zeros((0, samples, pred_len, 2), np.float32), None)
 
 
+def select_forecasts(
+    fs: ForecastSet,
+    rows: np.ndarray,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    samples: int,
+    horizon: int,
+    fps: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, samples, horizon, 2) absolute forecasts and (n, samples) weights of n agents.
+
+    ``rows`` are the agents' rows in ``fs`` (-1 for agents that appeared after it was made: those
+    get constant velocity from ``pos``/``vel`` now, the documented fallback, with uniform weights).
+    """
+    have = rows >= 0
+    if have.all():
+        out = fs.samples[rows, :samples, :horizon]
+        weights = (
+            fs.weights[rows, :samples]
+            if fs.weights is not None
+            else np.full((len(rows), samples), 1.0 / samples, np.float32)
+        )
+        return out, weights
+    out = np.empty((len(rows), samples, horizon, 2), np.float32)
+    weights = np.full((len(rows), samples), 1.0 / samples, np.float32)
+    if have.any():
+        out[have] = fs.samples[rows[have], :samples, :horizon]
+        if fs.weights is not None:
+            weights[have] = fs.weights[rows[have], :samples]
+    steps = np.arange(1, horizon + 1) / fps
+    cv = pos[~have, None, :] + vel[~have, None, :] * steps[None, :, None]
+    out[~have] = cv[:, None]
+    return out, weights
+
+
+class PositionLog:
+    """Where every agent of a scene was at each env step of an episode (online histories, tails)."""
+
+    def __init__(self, n_steps: int, n_agents: int):
+        self.positions = np.zeros((n_steps, n_agents, 2))
+        self.valid = np.zeros((n_steps, n_agents), bool)
+
+    def record(self, step: int, idx: np.ndarray, pos: np.ndarray) -> None:
+        self.positions[step, idx] = pos
+        self.valid[step, idx] = True
+
+    def tail(self, agent: int, first: int, last: int) -> np.ndarray:
+        """(k, 2) logged positions of one agent at steps first..last (inclusive), where it was seen."""
+        return self.positions[first : last + 1, agent][self.valid[first : last + 1, agent]]
+
+
+def online_history(
+    replay,
+    log: PositionLog,
+    idx: np.ndarray,
+    t: float,
+    t0: float,
+    dt: float,
+    step: int,
+    fps: float,
+    obs_len: int,
+) -> np.ndarray:
+    """(n, obs_len, 2) histories at ``t`` from this episode's simulated positions, the recording before it.
+
+    ``log`` holds steps 0..``step`` of an episode that started at scene time ``t0`` with env
+    steps of ``dt`` seconds; history times before the episode (or not logged) come from the replay.
+    """
+    times = t - (obs_len - 1 - np.arange(obs_len)) / fps
+    pos, valid = replay.positions_at(idx, times)
+    steps = np.round((times - t0) / dt).astype(int)
+    inside = (steps >= 0) & (steps <= step)
+    if inside.any():
+        s = steps[inside]
+        logged = log.positions[s][:, idx].transpose(1, 0, 2)
+        ok = log.valid[s][:, idx].T
+        pos[:, inside] = np.where(ok[..., None], logged, pos[:, inside])
+        valid[:, inside] = ok | valid[:, inside]
+    return fill_invalid(pos, valid, backward=True)
+
+
 class ForecastProvider:
     """Forecasts for the agents of one scene, on the interval grid, cached or online."""
 
@@ -100,7 +180,7 @@ class ForecastProvider:
 
     def _request(self, idx: np.ndarray, history: np.ndarray, t: float) -> PredictionRequest:
         future = None
-        if self.predictor.name == "oracle":
+        if self.predictor.reads_future:
             times = t + np.arange(1, self.predictor.pred_len + 1) / self._fps
             pos, valid = self.replay.positions_at(idx, times)
             # beyond the end of a track the oracle holds the last recorded position

@@ -188,6 +188,39 @@ class ReplayTracks:
         return self.positions_at(idx, t - (length - 1 - np.arange(length)) / fps)
 
 
+def kinematic_bodies(
+    now: tuple[np.ndarray, np.ndarray, np.ndarray],
+    then: tuple[np.ndarray, np.ndarray, np.ndarray],
+    dt: float,
+    lut: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(idx, pos, vel) of the kinematic bodies that carry replayed agents from ``now`` to ``then``.
+
+    ``now`` and ``then`` are `ReplayTracks.state` at two times ``dt`` apart. Agents present at both
+    move at the velocity that takes them from one position to the next within the step; agents
+    that appear during the step stand at their first position from its start on. ``lut`` is a
+    scratch (A,) int array, all -1, and is left so.
+    """
+    idx0, pos0, vel0 = now
+    idx1, pos1, _ = then
+    lut[idx1] = np.arange(len(idx1))
+    nxt = lut[idx0]
+    lut[idx1] = -1
+    body_vel = vel0.copy()
+    ok = nxt >= 0
+    body_vel[ok] = (pos1[nxt[ok]] - pos0[ok]) / dt
+    lut[idx0] = 0
+    new = lut[idx1] < 0
+    lut[idx0] = -1
+    if not new.any():
+        return idx0, pos0, body_vel
+    return (
+        np.concatenate([idx0, idx1[new]]),
+        np.concatenate([pos0, pos1[new]]),
+        np.concatenate([body_vel, np.zeros((int(new.sum()), 2))]),
+    )
+
+
 @dataclass(frozen=True)
 class ReactiveConfig:
     """Reactive mode: when recorded pedestrians leave their recording to avoid the robot, and come back."""

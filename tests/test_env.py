@@ -110,14 +110,14 @@ def test_replay_fidelity_in_env(data_root: Path, tmp_path: Path) -> None:
         }
     )
     env.reset(seed=1)
-    scene = env._a.scene
+    scene = env.episode_state.assets.scene
     by_id = {t.agent_id: t for t in scene.tracks}
     for _ in range(50):
         env.step(np.zeros(2, np.float32))
-        frame = round(env.t * scene.fps)
-        assert abs(env.t * scene.fps - frame) < 1e-6
-        idx, pos, _ = env._agents
-        ids = env._a.replay.agent_ids[idx]
+        frame = round(env.episode_state.t * scene.fps)
+        assert abs(env.episode_state.t * scene.fps - frame) < 1e-6
+        idx, pos, _ = env.episode_state.agents
+        ids = env.episode_state.assets.replay.agent_ids[idx]
         for agent_id, p in zip(ids, pos, strict=True):
             track = by_id[int(agent_id)]
             row = np.flatnonzero(track.frames == frame)
@@ -125,18 +125,18 @@ def test_replay_fidelity_in_env(data_root: Path, tmp_path: Path) -> None:
             np.testing.assert_allclose(p, track.positions[row[0]], atol=1e-6)
         assert env.episode.replaced_agent not in set(ids.tolist())
         # the pymunk bodies sit exactly where the recording says
-        np.testing.assert_allclose(env._a.world.agent_positions(ids), pos, atol=1e-6)
+        np.testing.assert_allclose(env.episode_state.world.agent_positions(ids), pos, atol=1e-6)
 
 
 def test_constructed_collision_is_reported_with_impulse(plaza_env: DiLongCrowdEnv) -> None:
     env = plaza_env
     env.reset(seed=0)
-    _, pos, vel = env._agents
+    _, pos, vel = env.episode_state.agents
     target = pos[int(np.argmin(np.linalg.norm(vel, axis=1)))]
     start = target + np.array([-2.0, 0.0])
     episode = Episode(
         scene=env.episode.scene,
-        start_time=env.t,
+        start_time=env.episode_state.t,
         start=tuple(start),
         goal=tuple(target + np.array([5.0, 0.0])),
         time_limit=20.0,
@@ -144,9 +144,11 @@ def test_constructed_collision_is_reported_with_impulse(plaza_env: DiLongCrowdEn
     env.reset(options={"episode": episode})
     info = {}
     for _ in range(40):
-        target_now = env._agents[1][np.argmin(np.linalg.norm(env._agents[1] - env._robot_pos, axis=1))]
-        direction = target_now - env._robot_pos
-        _, _, term, trunc, info = env.step(env.action_type.scripted(direction, 1.5, env._heading))
+        state = env.episode_state
+        positions = state.agents[1]
+        target_now = positions[np.argmin(np.linalg.norm(positions - state.robot_pos, axis=1))]
+        direction = target_now - state.robot_pos
+        _, _, term, trunc, info = env.step(env.action_type.scripted(direction, 1.5, state.heading))
         if term or trunc:
             break
     assert info["collision"] and term
@@ -241,9 +243,9 @@ def test_reset_config_override_and_unicycle() -> None:
     env = DiLongCrowdEnv(config={**FAST, "predictor": "none", "observation": {"type": "kinematics"}})
     obs, _ = env.reset(seed=0, options={"config": {"action": {"type": "unicycle"}}})
     assert "forecast" not in obs and env.config["action"]["type"] == "unicycle"
-    heading0 = env._heading
+    heading0 = env.episode_state.heading
     env.step(np.array([0.5, 1.0], np.float32))
-    assert env._heading != heading0
+    assert env.episode_state.heading != heading0
 
 
 def test_shipped_manifests_load_and_replay(data_root: Path) -> None:
@@ -268,9 +270,9 @@ def test_agents_appearing_on_the_robot_pass_through_it() -> None:
     env = DiLongCrowdEnv(config={**FAST, "episode": {"goal_radius": 0.001}})
     env.reset(seed=0)
     # put the robot exactly where a recorded pedestrian will appear a moment later
-    replay = env._a.replay
+    replay = env.episode_state.assets.replay
     t_first = replay.spans[:, 0]
-    later = np.flatnonzero((t_first > env.t + 1.0) & (replay.labels == "Pedestrian"))
+    later = np.flatnonzero((t_first > env.episode_state.t + 1.0) & (replay.labels == "Pedestrian"))
     i = int(later[0])
     pos, _ = replay.positions_at(np.array([i]), np.array([t_first[i]]))
     start = tuple(pos[0, 0])
@@ -280,11 +282,11 @@ def test_agents_appearing_on_the_robot_pass_through_it() -> None:
     was_ghost = False
     for _ in range(5):
         _, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
-        was_ghost |= i in env._ghosts
+        was_ghost |= i in env.episode_state.ghosts
         if term or trunc:
             break
     assert was_ghost
-    assert not [c for c in env._stats.contacts if c["other_id"] == int(replay.agent_ids[i])]
+    assert not [c for c in env.episode_state.stats.contacts if c["other_id"] == int(replay.agent_ids[i])]
 
 
 def test_replace_episodes_are_reachable_at_the_preferred_speed(plaza_env: DiLongCrowdEnv) -> None:
@@ -296,7 +298,7 @@ def test_replace_episodes_are_reachable_at_the_preferred_speed(plaza_env: DiLong
     # a robot slower than every walker's need finds no fair episode, and the error says why
     from dilong_env.episodes import replace_episodes
 
-    candidates = plaza_env._scene_assets(plaza_env.scene_ids[0]).episode_candidates
+    candidates = plaza_env.episode_candidates(plaza_env.scene_ids[0])
     with pytest.raises(ValueError, match="reachable in its time limit"):
         replace_episodes(candidates, "synthetic:plaza", plaza_env.config["episode"], preferred_speed=1e-3)
 

@@ -134,7 +134,7 @@ def test_path_guidance_observes_the_waypoint_and_rewards_path_progress(data_root
     obs_p, _ = path.reset(seed=0, options={"episode": episode})
     start, goal = np.array(episode.start), np.array(episode.goal)
     np.testing.assert_allclose(obs_d["robot"][:2], goal - start, atol=1e-5)
-    route = path._a.paths.route(goal)
+    route = path.episode_state.assets.paths.route(goal)
     assert route.distance(start) > np.hypot(*(goal - start)) + 0.5  # this goal is round a corner
     offset = obs_p["robot"][:2]
     assert np.hypot(*offset) <= path.config["guidance"]["lookahead"] + 1e-5
@@ -144,7 +144,7 @@ def test_path_guidance_observes_the_waypoint_and_rewards_path_progress(data_root
     assert obs_d["robot"][2] == pytest.approx(np.hypot(*(goal - start)), rel=1e-6)
     before = route.distance(start)
     _, _, _, _, info = path.step(path.goal_action())
-    progress = before - route.distance(path._robot_pos)
+    progress = before - route.distance(path.episode_state.robot_pos)
     assert info["rewards"]["progress"] == pytest.approx(path.config["reward"]["progress"] * progress)
     direct.close()
     path.close()

@@ -230,7 +230,7 @@ def test_forecast_age_is_estimated_from_the_observation(crossing) -> None:
     for _ in range(20):
         age = mpc.estimate_forecast_age(mpc._view(obs), env.predictor.fps)
         # the test may read the env's clock: the forecast in force was made at the last grid time
-        true_age = env.t - math.floor(env.t / interval + 1e-9) * interval
+        true_age = env.episode_state.t - math.floor(env.episode_state.t / interval + 1e-9) * interval
         errors.append(abs(age - true_age))
         obs, *_ = env.step(mpc.act(obs, env))
     assert max(errors) < 0.05
