@@ -32,7 +32,7 @@ from benchmarks.sweeps import (
     sweep_setup,
     train_point,
 )
-from dilong_env.tables import format_table
+from predictors.tables import format_table
 
 NAME = "horizon"
 BASELINES = ("cv", "cv-sampled", "linear")

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
-from dilong_env.tables import format_table
+from predictors.tables import format_table
 
 NAME = "predictors"
 #: Published rows (Das et al., SDD tables; pixels), quoted, not measured here.

@@ -29,7 +29,7 @@ from benchmarks.sweeps import (
     sweep_setup,
     train_point,
 )
-from dilong_env.tables import format_table
+from predictors.tables import format_table
 
 NAME = "teacher_length"
 OBS_S = 5  # t_p of the long-term protocol

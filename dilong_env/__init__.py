@@ -6,7 +6,8 @@ that ``gymnasium.make("dilong_env:DiLongCrowd-v0")`` also works in spawned subpr
 
 from gymnasium.envs.registration import register, registry
 
-__version__ = "0.1.0"
+from predictors import __version__
+
 ENV_ID = "DiLongCrowd-v0"
 
 if ENV_ID not in registry:

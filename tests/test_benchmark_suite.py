@@ -105,7 +105,7 @@ def test_renderer_marks_a_benchmark_whose_last_run_failed(tmp_path: Path) -> Non
 
 
 def test_bench_all_exits_nonzero_when_one_fails(tmp_path: Path) -> None:
-    from dilong_env.cli import main as cli
+    from benchmarks.cli.main import main as cli
 
     argv = [
         "bench",

@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from dilong_env.cli import main
+from benchmarks.cli.main import main
 
 
 def test_data_summary_json_on_real_sdd(data_root: Path, tmp_path: Path, capsys) -> None:
@@ -34,7 +34,7 @@ def test_missing_data_root_is_one_plain_sentence(tmp_path: Path, capsys, monkeyp
 
 def test_unknown_option_value_is_rejected() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "dilong_env.cli", "data", "summary", "--dataset", "kitti"],
+        [sys.executable, "-m", "benchmarks.cli.main", "data", "summary", "--dataset", "kitti"],
         capture_output=True,
         text=True,
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from dilong_env.cli import main
+from benchmarks.cli.main import main
 
 
 def test_demo_on_the_embedded_scene(tmp_path: Path, capsys, monkeypatch, cache_dir: Path) -> None:

@@ -94,7 +94,7 @@ def test_ddp_two_cpu_processes(tmp_path: Path, data_root: Path, cache_dir: Path)
     import json
 
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517"]
-    cmd += ["-m", "dilong_env.cli", "predict", "train", "--data-root", str(data_root)]
+    cmd += ["-m", "benchmarks.cli.main", "predict", "train", "--data-root", str(data_root)]
     cmd += ["--out", str(tmp_path / "ddp"), "--epochs", "1", "--batch-size", "4", "--quiet"]
     cmd += ["--max-train-windows", "16", "--val-max-windows", "4"]
     cmd += ["--model-overrides", json.dumps(TINY_MODEL), "--crop-overrides", json.dumps(TINY_CROP)]

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dilong_env.cli import main
+from benchmarks.cli.main import main
 from predictors.evaluation import EvalConfig, build_predictor, evaluate, load_eval_windows
 
 KEYS = {"predictor", "dataset", "setting", "split", "unit", "n_agents", "ade", "fde", "kde_nll", "miss_rate",

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dilong_env.tables import format_table
 from predictors.atomic import atomic_write_json
+from predictors.tables import format_table
 
 
 def _forecast_rows(

@@ -1,0 +1,142 @@
+"""The ``dilong agent`` subcommands: train an SB3 policy, evaluate any policy on a manifest.
+
+The ``dilong`` command is assembled in `benchmarks.cli.main`; this module only adds the
+subcommands that are about agents, and imports nothing above it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from predictors.cli import add_data_root, json_object
+from predictors.tables import format_table
+
+
+def cmd_agent_train(args: argparse.Namespace) -> int:
+    from agents.evaluation import resolve_manifest
+    from agents.train import train
+    from agents.train_config import TrainConfig
+
+    fields = {
+        "algo": args.algo,
+        "forecast": args.forecast,
+        "scenes": args.scenes,
+        "eval_episodes": str(resolve_manifest(args.eval_episodes)) if args.eval_episodes else None,
+        "n_envs": args.n_envs,
+        "total_steps": args.steps,
+        "seed": args.seed,
+        "out": str(args.out) if args.out else None,
+        "data_root": args.data_root,
+        "env_config": json_object(args.env_config, "--env-config", '{"mode": "reactive"}'),
+        "residual": args.residual,
+        "residual_scale": args.residual_scale,
+    }
+    overrides = json_object(args.overrides, "--overrides", '{"learning_rate": 1e-4}')
+    clash = sorted(set(overrides) & set(fields))
+    if clash:
+        raise ValueError(f"--overrides may not set {clash}: use their own flags")
+    config = TrainConfig.from_dict({**fields, **overrides})
+    out = train(config, progress=not args.quiet)
+    print(f"model, logs and stats in {out}")
+    return 0
+
+
+def cmd_agent_eval(args: argparse.Namespace) -> int:
+    from agents.evaluation import aggregate, eval_env_config, resolve_manifest, run_episodes, write_results
+    from agents.policies import resolve_policy
+    from dilong_env.env import DiLongCrowdEnv
+    from dilong_env.episodes import read_manifest
+
+    args.episodes = resolve_manifest(args.episodes)
+    episodes = read_manifest(args.episodes)
+    scenes = sorted({e.scene for e in episodes})
+    policy = resolve_policy(args.policy)
+    config = eval_env_config(
+        episodes,
+        args.forecast,
+        data_root=args.data_root,
+        mode=args.mode,
+        checkpoint=args.checkpoint,
+        overrides=json_object(args.env_config, "--env-config", '{"mode": "reactive"}'),
+        trained_policy=args.policy if hasattr(policy, "model") else None,
+    )
+    env = DiLongCrowdEnv(config=config)
+    records = run_episodes(env, policy, episodes, seed=args.seed, progress=not args.quiet)
+    agg = aggregate(records, seed=args.seed)
+    agg |= {
+        "policy": args.policy,
+        "forecast": args.forecast,
+        "episodes": str(args.episodes),
+        "mode": args.mode,
+    }
+    out = args.json or Path(args.episodes).with_suffix(f".{Path(args.policy).stem}-{args.forecast}.json")
+    write_results(records, agg, out.with_suffix(".jsonl"), out)
+    rows = []
+    keys = ["success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length"]
+    for key in [*keys, "min_distance", "personal_share", "jerk"]:
+        ci = agg.get(f"{key}_ci")
+        rows.append([key, agg.get(key), "-" if ci is None else f"[{ci[0]:.3g}, {ci[1]:.3g}]"])
+    print(f"{args.policy} with {args.forecast} forecasts on {len(episodes)} episodes ({', '.join(scenes)})")
+    print(format_table(["metric", "value", "95% CI"], rows))
+    print(f"wrote {out} and {out.with_suffix('.jsonl')}")
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``agent`` to the ``dilong`` command's subparsers."""
+    agent = sub.add_parser("agent", help="navigation policies").add_subparsers(dest="action", required=True)
+    p = agent.add_parser("train", help="train an SB3 policy on forecast-aware observations")
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    p.add_argument("--forecast", choices=["none", "cv", "cv-sampled", "oracle", "dilong"], default="cv")
+    p.add_argument("--scenes", nargs="+", default=["synthetic:plaza"], help="training scene ids or globs")
+    p.add_argument(
+        "--eval-episodes",
+        default=None,
+        help="held-apart manifest: a path or a shipped name (sdd-test, plaza-5; default: generated)",
+    )
+    p.add_argument("--n-envs", type=int, default=1, help="SubprocVecEnv workers (1: DummyVecEnv)")
+    p.add_argument("--steps", type=int, default=200_000, help="total env steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--residual",
+        choices=["goal", "social-force", "forecast-mpc"],
+        default=None,
+        help="learn a correction to this planner's action instead of the whole action (residual RL)",
+    )
+    p.add_argument(
+        "--residual-scale", type=float, default=1.0, help="the correction's scale, in [-1, 1] action units"
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="run folder (default: runs/<algo>-<forecast>-seed<S>)"
+    )
+    p.add_argument("--env-config", default=None, help="env config overrides as JSON")
+    p.add_argument(
+        "--overrides",
+        default=None,
+        help='TrainConfig fields as JSON (see agents.train_config), e.g. {"learning_rate": 1e-4}',
+    )
+    add_data_root(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_agent_train)
+    p = agent.add_parser(
+        "eval", help="run a policy on a fixed episode manifest; per-episode JSONL + aggregate"
+    )
+    p.add_argument("--policy", required=True, help="goal, social-force, forecast-mpc or a trained model .zip")
+    p.add_argument(
+        "--forecast", choices=["none", "cv", "cv-sampled", "linear", "oracle", "dilong"], default="cv"
+    )
+    p.add_argument("--checkpoint", type=Path, default=None, help="Di-Long checkpoint for --forecast dilong")
+    p.add_argument(
+        "--episodes",
+        type=Path,
+        required=True,
+        help="episode manifest (dilong env episodes), or a shipped one: plaza-5, sdd-test",
+    )
+    p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--env-config", default=None, help="env config overrides as JSON")
+    p.add_argument("--json", type=Path, default=None, help="aggregate JSON (the JSONL goes beside it)")
+    add_data_root(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_agent_eval)
