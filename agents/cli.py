@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 
 from predictors.cli import add_data_root, json_object
+from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
 
@@ -27,7 +28,7 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
         "total_steps": args.steps,
         "seed": args.seed,
         "out": str(args.out) if args.out else None,
-        "data_root": args.data_root,
+        "data_root": DataRoot.resolve(args.data_root).config_value,
         "env_config": json_object(args.env_config, "--env-config", '{"mode": "reactive"}'),
         "residual": args.residual,
         "residual_scale": args.residual_scale,
@@ -43,7 +44,13 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
 
 
 def cmd_agent_eval(args: argparse.Namespace) -> int:
-    from agents.evaluation import aggregate, eval_env_config, resolve_manifest, run_episodes, write_results
+    from agents.evaluation import (
+        aggregate,
+        eval_env_config,
+        resolve_manifest,
+        run_episodes,
+        write_episode_results,
+    )
     from agents.policies import resolve_policy
     from dilong_env.env import DiLongCrowdEnv
     from dilong_env.episodes import read_manifest
@@ -55,7 +62,7 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
     config = eval_env_config(
         episodes,
         args.forecast,
-        data_root=args.data_root,
+        data_root=DataRoot.resolve(args.data_root).config_value,
         mode=args.mode,
         checkpoint=args.checkpoint,
         overrides=json_object(args.env_config, "--env-config", '{"mode": "reactive"}'),
@@ -71,7 +78,7 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
         "mode": args.mode,
     }
     out = args.json or Path(args.episodes).with_suffix(f".{Path(args.policy).stem}-{args.forecast}.json")
-    write_results(records, agg, out.with_suffix(".jsonl"), out)
+    write_episode_results(records, agg, out.with_suffix(".jsonl"), out)
     rows = []
     keys = ["success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length"]
     for key in [*keys, "min_distance", "personal_share", "jerk"]:

@@ -23,12 +23,13 @@ from dilong_env import ENV_ID
 from dilong_env.config import DEFAULT_CONFIG, merge_config, validate_config
 from dilong_env.episodes import Episode, read_manifest
 from predictors.data import catalog
+from predictors.data.root import DataRootLike
 
 ENV_NAME = f"dilong_env:{ENV_ID}"
 
 
 # --------------------------------------------------------------------------- scenes and env configs
-def default_eval_scenes(scenes: list[str], data_root: str | Path | None = None) -> list[str]:
+def default_eval_scenes(scenes: list[str], data_root: DataRootLike = None) -> list[str]:
     """The held-apart evaluation scenes for training scenes of one dataset (`catalog.scene_split`)."""
     datasets = {s.split(":", 1)[0] for s in scenes}
     if len(datasets) != 1:

@@ -48,6 +48,7 @@ from agents.train_config import TrainConfig
 from dilong_env.episodes import Episode, read_manifest, write_manifest
 from predictors.atomic import atomic_path, atomic_write_json
 from predictors.data import catalog
+from predictors.data.root import DataRoot
 
 log = logging.getLogger(__name__)
 
@@ -86,14 +87,16 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
     )
 
 
-def _eval_setup(config: TrainConfig, train_scenes: list[str]) -> tuple[list[Episode], list[str], dict]:
+def _eval_setup(
+    config: TrainConfig, train_scenes: list[str], root: DataRoot
+) -> tuple[list[Episode], list[str], dict]:
     """(episodes, eval scenes, manifest meta) of a run, checked to be held apart from training."""
     if config.eval_episodes is not None:
         episodes = read_manifest(config.eval_episodes)
         eval_scenes = sorted({e.scene for e in episodes})
     else:
-        patterns = config.eval_scenes or default_eval_scenes(train_scenes, config.data_root)
-        eval_scenes = catalog.expand_scenes(patterns, config.data_root)
+        patterns = config.eval_scenes or default_eval_scenes(train_scenes, root)
+        eval_scenes = catalog.expand_scenes(patterns, root)
     overlap = sorted(set(eval_scenes) & set(train_scenes))
     if overlap and not config.allow_eval_overlap:
         raise ValueError(
@@ -118,8 +121,9 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     """
     out = config.run_dir
     out.mkdir(parents=True, exist_ok=True)
-    train_scenes = catalog.expand_scenes(config.scenes, config.data_root)
-    episodes, eval_scenes, meta = _eval_setup(config, train_scenes)
+    root = DataRoot.resolve(config.data_root)  # the envs get the config's string and resolve it themselves
+    train_scenes = catalog.expand_scenes(config.scenes, root)
+    episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root)
     env_config = make_env_config(config, train_scenes)
     eval_env_config = make_env_config(config, eval_scenes)
     manifest = write_manifest(out / "eval_episodes.json", episodes, meta=meta)

@@ -30,7 +30,6 @@ forecast-MPC with cv and oracle (no data needed; for CI).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -41,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.machine import describe_machine, machine_info, save_figure, write_results
+from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
 NAME = "navigation"
@@ -463,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.max_episodes is not None and args.max_episodes < 1:
         parser.error("--max-episodes must be at least 1")
-    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT") or None
+    data_root = DataRoot.resolve(args.data_root).config_value
     manifests, max_episodes = args.manifests, args.max_episodes
     rows = planner_rows(args.quick)
     if args.rows is not None:

@@ -14,11 +14,11 @@ scores). ``--quick`` evaluates one seed on the embedded plaza (no data needed), 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
+from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
 NAME = "predictors"
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         dilong[label] = [p for p in paths.split(",") if p]
     if args.dilong is None and DEFAULT_CHECKPOINT.is_file():
         dilong = {"Di-Long cpu (shipped)": [str(DEFAULT_CHECKPOINT)]}
-    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
+    data_root = DataRoot.resolve(args.data_root).config_value
     if args.quick:
         datasets, settings, seeds = ["synthetic"], ["long"], 1
     else:

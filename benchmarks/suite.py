@@ -22,6 +22,7 @@ from tqdm.auto import tqdm
 from benchmarks.machine import machine_info
 from benchmarks.readme import SECTIONS
 from predictors.atomic import atomic_write_json
+from predictors.data.root import DataRoot
 
 BENCHMARKS: tuple[str, ...] = tuple(SECTIONS)
 
@@ -81,7 +82,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     out = args.out / "quick" if args.quick else args.out
-    record = run_suite(out, args.quick, args.data_root, args.only, progress=not args.quiet)
+    data_root = DataRoot.resolve(args.data_root).config_value
+    record = run_suite(out, args.quick, data_root, args.only, progress=not args.quiet)
     failed = [r["benchmark"] for r in record["runs"] if r["status"] != "ok"]
     if args.readme is not None:
         from benchmarks import readme

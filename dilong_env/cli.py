@@ -10,11 +10,12 @@ import argparse
 from pathlib import Path
 
 from predictors.cli import add_data_root
+from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
 
 def _env_config(args: argparse.Namespace, **extra) -> dict:
-    config = {"scene": args.scene, "data_root": args.data_root, **extra}
+    config = {"scene": args.scene, "data_root": DataRoot.resolve(args.data_root).config_value, **extra}
     if getattr(args, "predictor", None):
         config["predictor"] = args.predictor
     if getattr(args, "mode", None):

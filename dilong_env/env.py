@@ -31,6 +31,7 @@ from dilong_env.rewards import expected_intrusions, reward_components
 from dilong_env.scene_assets import SceneAssetCache, SceneAssets, SceneAssetSpec
 from dilong_env.world import Contact, World
 from predictors.data import catalog
+from predictors.data.root import DataRoot
 from predictors.protocol import SETTINGS
 from predictors.registry import make_predictor
 
@@ -108,9 +109,11 @@ class DiLongCrowdEnv(gym.Env):
         self.dt = 1.0 / config["policy_hz"]
         self.substeps = round(config["physics_hz"] / config["policy_hz"])
         self.metadata = {**self.metadata, "render_fps": config["policy_hz"]}
-        self.scene_ids = catalog.expand_scenes(config["scene"], config["data_root"])
+        #: the config's data root, resolved once here and handed to everything below
+        self.data_root = DataRoot.resolve(config["data_root"])
+        self.scene_ids = catalog.expand_scenes(config["scene"], self.data_root)
         for scene_id in self.scene_ids:
-            catalog.check_scene(scene_id, config["data_root"])
+            catalog.check_scene(scene_id, self.data_root)
         self.setting = SETTINGS[config["forecast"]["setting"]]
         self.predictor = None
         if config["predictor"] != "none":
@@ -127,7 +130,7 @@ class DiLongCrowdEnv(gym.Env):
         self.observation_type = make_observation_type(config["observation"])
         self.action_space = self.action_type.space
         self.observation_space = self.observation_type.space
-        assets_changed = self._assets.configure(SceneAssetSpec.from_config(config))
+        assets_changed = self._assets.configure(SceneAssetSpec.from_config(config, self.data_root))
         if assets_changed or not old or _pool_key(old) != _pool_key(config):
             self._replace_pool: dict[str, list[Episode]] = {}  # scene -> its replace episodes
             self._episode_candidates: dict[str, ReplayWithFreeStartGoal] = {}

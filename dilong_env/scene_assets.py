@@ -21,6 +21,7 @@ from dilong_env.replay import ReplayTracks
 from dilong_env.world import WorldConfig, extract_obstacles
 from predictors.data import catalog
 from predictors.data.cache import ArrayCache
+from predictors.data.root import DataRoot
 from predictors.data.scene import AGENT_CLASSES, PEDESTRIAN, SEMANTIC_CLASSES, Scene
 from predictors.protocol import Predictor, SceneContext
 
@@ -34,7 +35,7 @@ CLASS_INDEX = {name: i for i, name in enumerate(AGENT_CLASSES)}
 class SceneAssetSpec:
     """The config values scene assets depend on (compared, never hashed: kwargs may hold lists)."""
 
-    data_root: str | None
+    data_root: DataRoot  # resolved from config['data_root'] (compared by its folder)
     robot_radius: float  # m
     cell_size: float  # m, guidance grid
     inflation: float  # m
@@ -51,10 +52,11 @@ class SceneAssetSpec:
     seed: int = 0
 
     @classmethod
-    def from_config(cls, config: dict[str, Any]) -> SceneAssetSpec:
+    def from_config(cls, config: dict[str, Any], data_root: DataRoot | None = None) -> SceneAssetSpec:
+        """The spec of a (validated) env config; ``data_root`` is its data root, when already resolved."""
         g, f, obs = config["guidance"], config["forecast"], config["observation"]
         return cls(
-            data_root=None if config["data_root"] is None else str(config["data_root"]),
+            data_root=data_root if data_root is not None else DataRoot.resolve(config["data_root"]),
             robot_radius=config["robot"]["radius"],
             cell_size=g["cell_size"],
             inflation=g["inflation"],

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
 
@@ -43,7 +44,7 @@ def cmd_data_summary(args: argparse.Namespace) -> int:
     from predictors.atomic import atomic_write_json
     from predictors.data.summary import summarize
 
-    summary = summarize(args.dataset, args.data_root, progress=not args.quiet)
+    summary = summarize(args.dataset, DataRoot.resolve(args.data_root), progress=not args.quiet)
     classes = sorted({c for s in summary.values() for c in s["agents_by_class"]})
     rows = [
         [
@@ -81,7 +82,7 @@ def cmd_predict_eval(args: argparse.Namespace) -> int:
         samples=args.samples,
         seeds=args.seeds,
         checkpoint=args.checkpoint,
-        data_root=args.data_root,
+        data_root=DataRoot.resolve(args.data_root),
     )
     result = evaluate(config, progress=not args.quiet)
     print(format_eval_result(result))
@@ -92,16 +93,16 @@ def cmd_predict_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_predict_train(args: argparse.Namespace) -> int:
-    from predictors.dilong.training import TrainConfig, resolve_config, train
+    from predictors.dilong.training import DiLongTrainConfig, resolve_config, train_dilong
 
     explicit = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr") if getattr(args, k) is not None}
-    config = TrainConfig(
+    config = DiLongTrainConfig(
         preset=args.config,
         dataset=args.dataset,
         setting=args.setting,
         out=str(args.out),
         seed=args.seed,
-        data_root=args.data_root,
+        data_root=DataRoot.resolve(args.data_root).config_value,
         device=args.device,
         threads=args.threads,
         max_train_windows=args.max_train_windows,
@@ -112,7 +113,7 @@ def cmd_predict_train(args: argparse.Namespace) -> int:
         **explicit,
     )
     config = resolve_config(config, explicit)
-    out = train(config, resume=args.resume, progress=not args.quiet)
+    out = train_dilong(config, resume=args.resume, progress=not args.quiet)
     print(f"checkpoints and metrics in {out} (best: {out / 'best.pt'})")
     return 0
 

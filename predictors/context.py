@@ -6,7 +6,7 @@ import functools
 from pathlib import Path
 
 from predictors.data import catalog, sdd
-from predictors.data.root import resolve_data_root
+from predictors.data.root import DataRootLike, resolve_data_root
 from predictors.protocol import SceneContext
 
 
@@ -20,7 +20,7 @@ def _labels(scene_id: str, root: str | None):
     return None if found is None else found[0]
 
 
-def scene_context(scene_id: str, data_root: str | Path | None, meters_per_pixel: float) -> SceneContext:
+def scene_context(scene_id: str, data_root: DataRootLike, meters_per_pixel: float) -> SceneContext:
     """The semantic labels of ``scene_id`` (None where the scene has no map), placed at ``meters_per_pixel``.
 
     ``meters_per_pixel`` must be the scale the caller's coordinates use (for the processed SDD

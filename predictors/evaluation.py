@@ -7,6 +7,7 @@ test and reports in metres.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from tqdm.auto import tqdm
 from predictors.baselines import ConstantVelocitySampled
 from predictors.data import catalog
 from predictors.data.errors import DataNotFoundError
+from predictors.data.root import DataRoot, DataRootLike
 from predictors.data.windows import Windows
 from predictors.metrics import MISS_THRESHOLDS, evaluate_forecast
 from predictors.protocol import SETTINGS, ForecastSetting, PredictionRequest, Predictor
@@ -41,7 +43,7 @@ class EvalConfig:
     samples: int = 20  # K of best-of-K
     seeds: int = 3  # independent sampling runs; mean and std over them
     checkpoint: str | None = None  # model weights, or fitted baseline parameters (JSON)
-    data_root: str | None = None  # default: $DILONG_DATA_ROOT
+    data_root: DataRootLike = None  # default: $DILONG_DATA_ROOT
     batch_size: int = 1024  # windows per predictor call
     extra: dict = field(default_factory=dict)
 
@@ -131,7 +133,7 @@ def forecast_windows(
     seed: int,
     batch_size: int = 1024,
     progress=None,
-    data_root: str | None = None,
+    data_root: DataRootLike = None,
 ) -> np.ndarray:
     """(N, S, K_f, 2) metre samples for every window, in batches, from one seeded generator.
 
@@ -173,6 +175,8 @@ def evaluate(
     caller already holds them, are used instead of loading them again; a predictor given here
     is still checked against the setting.
     """
+    # resolved once here: the windows, the fitted predictor and every scene context share it
+    config = dataclasses.replace(config, data_root=DataRoot.resolve(config.data_root))
     if windows is None:
         windows = load_eval_windows(config)
     if predictor is None:

@@ -9,19 +9,17 @@ episode; a printed summary and ``summary.json``. With a data root (``--data-root
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from predictors.atomic import atomic_write_json
+from predictors.data.root import DataRoot, DataRootLike
 from predictors.tables import format_table
 
 
-def _forecast_rows(
-    dataset: str, data_root: str | None, predictors: list[tuple[str, str | None]]
-) -> list[dict]:
+def _forecast_rows(dataset: str, data_root: DataRoot, predictors: list[tuple[str, str | None]]) -> list[dict]:
     from predictors.evaluation import EvalConfig, evaluate
 
     rows = []
@@ -50,7 +48,7 @@ def _navigation_rows(env_config: dict, n_episodes: int, seed: int) -> tuple[list
     return rows, episodes
 
 
-def run_demo(out: str | Path, data_root: str | None = None, seed: int = 0, episodes: int = 6) -> dict:
+def run_demo(out: str | Path, data_root: DataRootLike = None, seed: int = 0, episodes: int = 6) -> dict:
     """Run the demo, write its files into ``out`` and return the summary."""
     from dilong_env.env import DiLongCrowdEnv
     from dilong_env.recording import record_episode
@@ -60,7 +58,8 @@ def run_demo(out: str | Path, data_root: str | None = None, seed: int = 0, episo
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    data_root = data_root or os.environ.get("DILONG_DATA_ROOT") or None
+    root = DataRoot.resolve(data_root)  # once; env configs get its folder as a string
+    data_root = root.config_value
     t0 = time.perf_counter()
     summary: dict = {"data_root": data_root}
 
@@ -76,7 +75,7 @@ def run_demo(out: str | Path, data_root: str | None = None, seed: int = 0, episo
     summary["forecasts"] = {}
     for dataset in datasets:
         print(f"2/4 forecast accuracy, {dataset} long-term test split (best of 20)")
-        rows = _forecast_rows(dataset, data_root, predictors)
+        rows = _forecast_rows(dataset, root, predictors)
         summary["forecasts"][dataset] = rows
         unit = rows[0]["unit"]
         print(format_table(

@@ -41,6 +41,7 @@ from benchmarks.throughput.env import env_config, single_process, vec_env_stats
 from benchmarks.throughput.latency import latency_request, latency_windows, time_predict
 from benchmarks.throughput.report import markdown, plot, ratio_text, targets, verdict
 from benchmarks.throughput.training import train_throughput, training_data
+from predictors.data.root import DataRoot
 
 __all__ = ["NAME", "PHASES", "TARGETS", "Budget", "Target", "main", "markdown", "plot", "targets"]
 
@@ -290,10 +291,10 @@ def run_training(source: str, data_root: str | None, budget: Budget, threads: li
 
     from predictors.dilong.dataset import WindowDataset
     from predictors.dilong.model import DiLongNet
-    from predictors.dilong.training import TrainConfig, crop_spec, model_config, resolve_config
+    from predictors.dilong.training import DiLongTrainConfig, crop_spec, model_config, resolve_config
 
     windows, maps, what = training_data(source, data_root)
-    config = resolve_config(TrainConfig(preset="cpu", setting="long", data_root=data_root))
+    config = resolve_config(DiLongTrainConfig(preset="cpu", setting="long", data_root=data_root))
     spec = crop_spec(config)
     dataset = WindowDataset(windows, maps, spec, augment=config.augment, seed=0)
     before = torch.get_num_threads()
@@ -379,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint and not Path(args.checkpoint).is_file():
         parser.error(f"no Di-Long checkpoint at {args.checkpoint}")
     checkpoint = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
-    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
+    data_root = DataRoot.resolve(args.data_root).config_value
     real = bool(data_root) and not args.quick
     scene = args.scene if real else "synthetic:plaza"
     source = "sdd-processed" if real else "synthetic"

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 from predictors.data import sdd, sdd_processed
 from predictors.data.cache import ArrayCache, cache_key
 from predictors.data.errors import DataNotFoundError
-from predictors.data.root import require_folder, resolve_data_root
+from predictors.data.root import DataRoot, DataRootLike, require_folder
 from predictors.data.scene import Scene
 from predictors.data.splits import IND_TEST_RECORDINGS, SDD_TEST_VIDEOS, SPLIT_NAMES, SplitSpec
 from predictors.data.windows import WindowConfig, Windows, concatenate, scene_windows
@@ -57,7 +57,7 @@ def _synthetic_scene(name: str) -> Scene:
     return make_plaza_scene(seed=_plaza_seed(name))
 
 
-def scene_semantic_map(scene_id: str, data_root: str | Path | None = None) -> tuple[np.ndarray, float] | None:
+def scene_semantic_map(scene_id: str, data_root: DataRootLike = None) -> tuple[np.ndarray, float] | None:
     """A scene's (H, W) semantic labels and metres per pixel (None: it has no map).
 
     The embedded plaza's map comes without simulating its walkers; other scenes are loaded.
@@ -72,11 +72,17 @@ def scene_semantic_map(scene_id: str, data_root: str | Path | None = None) -> tu
     return (scene.semantic_labels, scene.meters_per_pixel) if scene.has_semantic_map else None
 
 
-def list_scenes(dataset: str, data_root: str | Path | None = None) -> list[str]:
+def list_scenes(dataset: str, data_root: DataRootLike = None) -> list[str]:
     """Scene ids available for ``dataset`` under the data root (synthetic needs none)."""
     if dataset == "synthetic":
         return ["synthetic:plaza" if s == 0 else f"synthetic:plaza-{s}" for s in SYNTHETIC_SEEDS]
-    root = resolve_data_root(data_root)
+    if dataset not in DATASETS:
+        raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
+    root = DataRoot.resolve(data_root)
+    return list(root.remember(("scenes", dataset), lambda: _list_scenes(dataset, root.require())))
+
+
+def _list_scenes(dataset: str, root: Path) -> list[str]:
     if dataset == "sdd":
         return [f"sdd:{v}" for v in sdd.list_videos(root)]
     if dataset == "ind":
@@ -99,12 +105,12 @@ def parse_scene_id(scene_id: str) -> tuple[str, str]:
     return dataset, name
 
 
-def load_scene(scene_id: str, data_root: str | Path | None = None) -> Scene:
+def load_scene(scene_id: str, data_root: DataRootLike = None) -> Scene:
     """Load a scene by id, e.g. ``sdd:gates/video2``, ``ind:07``, ``synthetic:plaza``."""
     dataset, name = parse_scene_id(scene_id)
     if dataset == "synthetic":
         return _synthetic_scene(name)
-    root = resolve_data_root(data_root)
+    root = DataRoot.resolve(data_root).require()
     if dataset == "sdd":
         return sdd.load_scene(root, name)
     if dataset == "ind":
@@ -116,8 +122,9 @@ def load_scene(scene_id: str, data_root: str | Path | None = None) -> Scene:
     raise ValueError(f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected one of {DATASETS}")
 
 
-def expand_scene_pattern(pattern: str, data_root: str | Path | None = None) -> list[str]:
+def expand_scene_pattern(pattern: str, data_root: DataRootLike = None) -> list[str]:
     """Scene ids matching a glob such as ``sdd:gates/*`` (a plain id is returned as it is)."""
+    data_root = DataRoot.resolve(data_root)  # once, for every call below
     if not any(c in pattern for c in "*?["):
         return [pattern]
     dataset = pattern.partition(":")[0]
@@ -127,7 +134,7 @@ def expand_scene_pattern(pattern: str, data_root: str | Path | None = None) -> l
     return matches
 
 
-def scene_input_files(scene_id: str, data_root: str | Path | None = None) -> list[Path]:
+def scene_input_files(scene_id: str, data_root: DataRootLike = None) -> list[Path]:
     """The files a scene is built from, known without reading them (for cache keys).
 
     The synthetic scenes are built from code, so their "input files" are the generator modules.
@@ -138,7 +145,7 @@ def scene_input_files(scene_id: str, data_root: str | Path | None = None) -> lis
         from predictors.data import synthetic
 
         return [Path(synthetic.__file__), Path(social_force.__file__)]
-    root = resolve_data_root(data_root)
+    root = DataRoot.resolve(data_root).require()
     if dataset == "sdd":
         folder = root / "sdd" / name.strip("/")
         return [folder / "annotations.txt", root / "sdd" / "estimated_scales.yaml"]
@@ -152,8 +159,9 @@ def scene_input_files(scene_id: str, data_root: str | Path | None = None) -> lis
     raise ValueError(f"unknown dataset {dataset!r} in scene id {scene_id!r}; expected one of {DATASETS}")
 
 
-def check_scene(scene_id: str, data_root: str | Path | None = None) -> None:
+def check_scene(scene_id: str, data_root: DataRootLike = None) -> None:
     """Raise a clear error now if ``scene_id`` cannot be loaded (unknown dataset, missing files)."""
+    data_root = DataRoot.resolve(data_root)  # once, for every call below
     dataset, name = parse_scene_id(scene_id)
     if dataset not in DATASETS or dataset == "sdd-processed":
         raise ValueError(
@@ -173,10 +181,11 @@ def check_scene(scene_id: str, data_root: str | Path | None = None) -> None:
 def load_scene_windows(
     scene_id: str,
     config: WindowConfig,
-    data_root: str | Path | None = None,
+    data_root: DataRootLike = None,
     cache: ArrayCache | None = None,
 ) -> Windows:
     """Windows of one scene through the cache; the scene is only read on a cache miss."""
+    data_root = DataRoot.resolve(data_root)  # once, for every call below
     files = [f for f in scene_input_files(scene_id, data_root) if f.is_file()]
     if not files:
         raise DataNotFoundError(f"scene {scene_id!r} has no input files under the data root")
@@ -191,7 +200,7 @@ def load_scene_windows(
 
 
 def processed_windows(
-    data_root: str | Path | None,
+    data_root: DataRootLike,
     setting: str,
     split: str,
     split_spec: SplitSpec | None = None,
@@ -205,7 +214,7 @@ def processed_windows(
     """
     if split not in SPLIT_NAMES:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLIT_NAMES}")
-    root = resolve_data_root(data_root)
+    root = DataRoot.resolve(data_root).require()
     config = config or WindowConfig.preset(setting)
     source = "test" if split == "test" else "train"
     files = sdd_processed.input_files(root, setting, source)
@@ -240,13 +249,14 @@ def load_windows(
     dataset: str,
     setting: str,
     split: str,
-    data_root: str | Path | None = None,
+    data_root: DataRootLike = None,
     split_spec: SplitSpec | None = None,
     config: WindowConfig | None = None,
     cache: ArrayCache | None = None,
     progress: bool = False,
 ) -> Windows:
     """Windows of one split. ``sdd-processed`` reads the literature's files; the others cut scenes."""
+    data_root = DataRoot.resolve(data_root)  # once, for every call below
     if dataset not in DATASETS:
         raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
     if split not in SPLIT_NAMES:
@@ -277,10 +287,9 @@ def load_windows(
 SYNTHETIC_EVAL_SCENE = "synthetic:plaza-5"
 
 
-def expand_scenes(
-    patterns: str | list[str] | tuple[str, ...], data_root: str | Path | None = None
-) -> list[str]:
+def expand_scenes(patterns: str | list[str] | tuple[str, ...], data_root: DataRootLike = None) -> list[str]:
     """Scene ids matched by one id / glob or a list of them, in order, without duplicates."""
+    data_root = DataRoot.resolve(data_root)  # once, for every call below
     if isinstance(patterns, str):
         patterns = [patterns]
     out: list[str] = []
@@ -289,13 +298,14 @@ def expand_scenes(
     return out
 
 
-def scene_split(dataset: str, data_root: str | Path | None = None) -> tuple[list[str], list[str]]:
+def scene_split(dataset: str, data_root: DataRootLike = None) -> tuple[list[str], list[str]]:
     """Default (train, eval) scene ids of a dataset, split by video so they never overlap.
 
     ``synthetic``: ``plaza`` / ``plaza-5`` (another seed of the generator, i.e. another "video");
     ``sdd``: the TrajNet training videos under the data root / its test videos (`SDD_TEST_VIDEOS`);
     ``ind``: recordings 07+ / 00-06 (`IND_TEST_RECORDINGS`). Other datasets have no default.
     """
+    data_root = DataRoot.resolve(data_root)  # once, for every call below
     if dataset == "synthetic":
         return ["synthetic:plaza"], [SYNTHETIC_EVAL_SCENE]
     if dataset == "sdd":

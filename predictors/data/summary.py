@@ -9,7 +9,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from predictors.data import catalog, sdd_processed
-from predictors.data.root import resolve_data_root
+from predictors.data.root import DataRoot, DataRootLike
 from predictors.data.scene import PEDESTRIAN, Scene
 from predictors.data.windows import WindowConfig, count_windows
 
@@ -47,10 +47,11 @@ def processed_summary(root: Path, progress: bool = False) -> dict[str, dict]:
     return dict(sorted(out.items()))
 
 
-def summarize(dataset: str, data_root: str | Path | None = None, progress: bool = False) -> dict[str, dict]:
+def summarize(dataset: str, data_root: DataRootLike = None, progress: bool = False) -> dict[str, dict]:
     """Mapping from scene id (without dataset prefix, e.g. ``gates/video2``) to its counts."""
+    data_root = DataRoot.resolve(data_root)
     if dataset == "sdd-processed":
-        return processed_summary(resolve_data_root(data_root), progress)
+        return processed_summary(data_root.require(), progress)
     ids = catalog.list_scenes(dataset, data_root)
     load: Callable[[str], Scene] = lambda sid: catalog.load_scene(sid, data_root)  # noqa: E731
     out = {}

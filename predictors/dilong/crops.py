@@ -42,7 +42,7 @@ import numpy as np
 
 from predictors.data import catalog, sdd, sdd_processed
 from predictors.data.errors import DataNotFoundError
-from predictors.data.root import resolve_data_root
+from predictors.data.root import DataRoot, DataRootLike, resolve_data_root
 from predictors.data.scene import SEMANTIC_CLASSES, Scene
 from predictors.data.windows import Windows
 
@@ -286,12 +286,12 @@ class SceneMaps:
         return cls(resolve)
 
     @classmethod
-    def from_data_root(cls, data_root: str | Path | None = None, strict: bool = True) -> SceneMaps:
+    def from_data_root(cls, data_root: DataRootLike = None, strict: bool = True) -> SceneMaps:
         """`from_sdd` on ``data_root`` or ``$DILONG_DATA_ROOT``."""
         return cls.from_sdd(resolve_data_root(data_root), strict=strict)
 
     @classmethod
-    def for_windows(cls, windows: Windows, data_root: str | Path, strict: bool = True) -> SceneMaps:
+    def for_windows(cls, windows: Windows, data_root: DataRootLike, strict: bool = True) -> SceneMaps:
         """SDD masks with the very metres-per-pixel the windows were converted with."""
         scales: dict[str, float] = {}
         for i, scene_id in enumerate(windows.scene_ids):
@@ -301,11 +301,12 @@ class SceneMaps:
             if not np.allclose(mpp, mpp[0], rtol=1e-9, atol=0):
                 raise ValueError(f"windows of {scene_id} disagree on metres per pixel: {np.unique(mpp)}")
             scales[scene_id] = float(mpp[0])
-        return cls.from_sdd(data_root, scales, strict)
+        return cls.from_sdd(resolve_data_root(data_root), scales, strict)
 
     @classmethod
-    def from_catalog(cls, data_root: str | Path | None = None) -> SceneMaps:
+    def from_catalog(cls, data_root: DataRootLike = None) -> SceneMaps:
         """Any catalog scene id: SDD masks for ``sdd:`` ids, the scene's own map otherwise."""
+        data_root = DataRoot.resolve(data_root)
         sdd_maps: list[SceneMaps] = []
 
         def resolve(scene_id: str) -> MapSource:
