@@ -3,7 +3,7 @@
 `run_episodes` gives one JSON-ready record per episode (the env's end-of-episode summary plus
 steps, return and, in reactive mode, the perturbation of the crowd); `aggregate` turns records
 into rates and means, each with a seeded 95% percentile-bootstrap interval over episodes;
-`write_results` stores both atomically. `resolve_manifest` and `eval_env_config` are how
+`write_episode_results` stores both atomically. `resolve_manifest` and `eval_env_config` are how
 ``dilong agent eval`` (and the navigation benchmark) find a manifest and build the env for it.
 """
 
@@ -190,7 +190,7 @@ def aggregate(records: Sequence[dict[str, Any]], n_boot: int = 2000, seed: int =
     return out
 
 
-def write_results(
+def write_episode_results(
     records: Sequence[dict[str, Any]],
     aggregate: dict[str, Any],
     jsonl_path: str | Path,

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from predictors.data.root import DataRoot
 from predictors.data.windows import Windows
 from predictors.metrics import displacement_errors
 from predictors.protocol import Predictor
@@ -54,10 +55,10 @@ def train_point(
     seed: int = 0,
 ) -> Path:
     """Train (or finish training) one Di-Long of a sweep; returns its best checkpoint."""
-    from predictors.dilong.training import TrainConfig, resolve_config, train
+    from predictors.dilong.training import DiLongTrainConfig, resolve_config, train_dilong
 
     explicit = {"epochs": budget.epochs}
-    config = TrainConfig(
+    config = DiLongTrainConfig(
         preset="cpu",
         dataset=dataset,
         setting="long",
@@ -76,7 +77,7 @@ def train_point(
     resume = (out / "last.pt").is_file()
     if resume:
         _check_same_setup(out, config.to_dict())
-    train(config, resume=resume, progress=False)
+    train_dilong(config, resume=resume, progress=False)
     return out / "best.pt"
 
 
@@ -100,7 +101,9 @@ def add_sweep_arguments(parser, datasets: dict, point: str) -> None:
     from benchmarks.machine import add_io_arguments
 
     add_io_arguments(parser)
-    parser.add_argument("--runs", type=Path, default=Path("runs/bench"), help="Di-Long checkpoints")
+    parser.add_argument(
+        "--runs", type=Path, default=None, help="Di-Long checkpoints (default: OUT/runs, beside the results)"
+    )
     parser.add_argument("--dataset", choices=sorted(datasets), default="sdd")
     parser.add_argument("--epochs", type=int, default=15, help=f"Di-Long training epochs per {point}")
     parser.add_argument("--seeds", type=int, default=3)
@@ -115,10 +118,9 @@ def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[i
     ``--quick`` is the embedded plaza with ``quick_points`` and `SweepBudget.quick`; otherwise a
     real dataset needs a data root (``--data-root`` or ``$DILONG_DATA_ROOT``).
     """
-    import os
 
     check_budget_args(parser, args)
-    data_root = args.data_root or os.environ.get("DILONG_DATA_ROOT")
+    data_root = DataRoot.resolve(args.data_root).config_value
     if args.quick:
         dataset, chosen, budget = "synthetic", list(quick_points), SweepBudget.quick()
     else:
@@ -126,7 +128,8 @@ def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[i
             parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
         dataset, chosen = args.dataset, sorted(set(points))
         budget = SweepBudget(epochs=args.epochs, seeds=args.seeds, threads=args.threads)
-    return dataset, chosen, budget, data_root, args.runs / f"{name}-{'quick' if args.quick else dataset}"
+    runs = args.runs if args.runs is not None else args.out / "runs"
+    return dataset, chosen, budget, data_root, runs / f"{name}-{'quick' if args.quick else dataset}"
 
 
 def sweep_payload(name: str, args, dataset: str, budget: SweepBudget, **fields: Any) -> dict[str, Any]:

@@ -12,7 +12,8 @@ from dilong_env.env import DiLongCrowdEnv
 from dilong_env.episodes import Episode
 from dilong_env.rendering import VideoWriter, save_png
 
-POLICIES = ("goal", "random")
+#: Built-in scripted policies by name (any object with ``act``/``reset`` works too).
+SCRIPTED_POLICIES = ("goal", "random")
 
 
 def record_episode(
@@ -33,8 +34,8 @@ def record_episode(
     Returns the final step's info (the episode summary). ``still`` also saves the middle frame
     as a PNG (the README's picture).
     """
-    if isinstance(policy, str) and policy not in POLICIES:
-        raise ValueError(f"unknown policy {policy!r}; expected one of {POLICIES} or a policy object")
+    if isinstance(policy, str) and policy not in SCRIPTED_POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; expected one of {SCRIPTED_POLICIES} or a policy object")
     if env.render_mode != "rgb_array":
         raise ValueError("record_episode needs an env made with render_mode='rgb_array'")
     rng = np.random.default_rng(seed)

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 
-COMPONENTS = ("progress", "goal", "collision", "discomfort", "time", "forecast_intrusion")
-
 
 def reward_components(
     cfg: dict,

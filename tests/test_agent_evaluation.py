@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.evaluation import SUMMARY_KEYS, aggregate, bootstrap_ci, run_episodes, write_results
+from agents.evaluation import SUMMARY_KEYS, aggregate, bootstrap_ci, run_episodes, write_episode_results
 from agents.planners import GoalPolicy
 from dilong_env.env import DiLongCrowdEnv
 
@@ -111,7 +111,7 @@ def test_perturbation_means_when_present() -> None:
 
 def test_results_are_written_and_round_trip(tmp_path: Path) -> None:
     agg = aggregate(RECORDS, n_boot=100)
-    jsonl, js = write_results(
+    jsonl, js = write_episode_results(
         RECORDS, agg, tmp_path / "out" / "episodes.jsonl", tmp_path / "out" / "agg.json"
     )
     lines = jsonl.read_text().splitlines()

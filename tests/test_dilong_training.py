@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from predictors.dilong.training import TrainConfig, load_checkpoint, resolve_config, train
+from predictors.dilong.training import DiLongTrainConfig, load_checkpoint, resolve_config, train_dilong
 
 TINY_MODEL = {
     "unet_encoder": [4, 4, 8, 8, 8],
@@ -25,9 +25,9 @@ TINY_MODEL = {
 TINY_CROP = {"grid": 32, "meters_per_cell": 2.0}
 
 
-def _config(out: Path, data_root: Path, epochs: int) -> TrainConfig:
+def _config(out: Path, data_root: Path, epochs: int) -> DiLongTrainConfig:
     explicit = {"epochs": epochs, "batch_size": 8}
-    cfg = TrainConfig(out=str(out), data_root=str(data_root), max_train_windows=16, val_max_windows=8,
+    cfg = DiLongTrainConfig(out=str(out), data_root=str(data_root), max_train_windows=16, val_max_windows=8,
                       val_samples=5, model=TINY_MODEL, crop=TINY_CROP, seed=3, **explicit)  # fmt: skip
     return resolve_config(cfg, explicit)
 
@@ -35,7 +35,7 @@ def _config(out: Path, data_root: Path, epochs: int) -> TrainConfig:
 def test_train_writes_metrics_checkpoints_and_config(
     tmp_path: Path, data_root: Path, cache_dir: Path
 ) -> None:
-    out = train(_config(tmp_path / "run", data_root, epochs=2), progress=False)
+    out = train_dilong(_config(tmp_path / "run", data_root, epochs=2), progress=False)
     rows = (out / "metrics.csv").read_text().splitlines()
     assert len(rows) == 3 and "val_fde_m" in rows[0] and "goal_distill" in rows[0]
     assert (out / "config.json").is_file() and (out / "best.pt").is_file()
@@ -45,9 +45,9 @@ def test_train_writes_metrics_checkpoints_and_config(
 
 
 def test_resume_matches_an_uninterrupted_run(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
-    straight = train(_config(tmp_path / "a", data_root, epochs=2), progress=False)
-    train(_config(tmp_path / "b", data_root, epochs=1), progress=False)
-    resumed = train(_config(tmp_path / "b", data_root, epochs=2), resume=True, progress=False)
+    straight = train_dilong(_config(tmp_path / "a", data_root, epochs=2), progress=False)
+    train_dilong(_config(tmp_path / "b", data_root, epochs=1), progress=False)
+    resumed = train_dilong(_config(tmp_path / "b", data_root, epochs=2), resume=True, progress=False)
     a = load_checkpoint(straight / "last.pt")["model"]
     b = load_checkpoint(resumed / "last.pt")["model"]
     assert a.keys() == b.keys()
@@ -56,11 +56,11 @@ def test_resume_matches_an_uninterrupted_run(tmp_path: Path, data_root: Path, ca
 
 
 def test_resume_refuses_another_model(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
-    train(_config(tmp_path / "c", data_root, epochs=1), progress=False)
+    train_dilong(_config(tmp_path / "c", data_root, epochs=1), progress=False)
     other = _config(tmp_path / "c", data_root, epochs=2)
     other.model = {**TINY_MODEL, "d_model": 32}
     with pytest.raises(ValueError, match="another model config"):
-        train(other, resume=True, progress=False)
+        train_dilong(other, resume=True, progress=False)
 
 
 def test_served_predictor_round_trip_and_errors(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:
@@ -68,7 +68,7 @@ def test_served_predictor_round_trip_and_errors(tmp_path: Path, data_root: Path,
     from predictors.protocol import PredictionRequest
     from predictors.registry import make_predictor
 
-    out = train(_config(tmp_path / "d", data_root, epochs=1), progress=False)
+    out = train_dilong(_config(tmp_path / "d", data_root, epochs=1), progress=False)
     pred = make_predictor("dilong", checkpoint=str(out / "best.pt"))
     again = DiLongPredictor(out / "best.pt")
     history = np.cumsum(np.full((6, 5, 2), 1.2), axis=1) + np.arange(6)[:, None, None] * 3.0
@@ -107,10 +107,10 @@ def test_ddp_two_cpu_processes(tmp_path: Path, data_root: Path, cache_dir: Path)
 
 def test_trains_on_scene_windows_with_another_horizon(tmp_path: Path, cache_dir: Path) -> None:
     explicit = {"epochs": 1, "batch_size": 8}
-    cfg = TrainConfig(out=str(tmp_path / "h"), dataset="synthetic", window={"pred_len": 12, "stride": 6},
-                      max_train_windows=16, val_max_windows=8, val_samples=5, model=TINY_MODEL,
-                      crop=TINY_CROP, **explicit)  # fmt: skip
-    out = train(resolve_config(cfg, explicit), progress=False)
+    cfg = DiLongTrainConfig(out=str(tmp_path / "h"), dataset="synthetic",
+                            window={"pred_len": 12, "stride": 6}, max_train_windows=16, val_max_windows=8,
+                            val_samples=5, model=TINY_MODEL, crop=TINY_CROP, **explicit)  # fmt: skip
+    out = train_dilong(resolve_config(cfg, explicit), progress=False)
     payload = load_checkpoint(out / "best.pt")
     assert payload["model_config"]["pred_len"] == 12 and payload["model_config"]["anchor"] == 6
     assert payload["train_config"]["window"] == {"pred_len": 12, "stride": 6}
@@ -127,4 +127,4 @@ def test_trains_on_scene_windows_with_another_horizon(tmp_path: Path, cache_dir:
 )
 def test_bad_dataset_or_window_options_are_named(dataset: str, window: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        resolve_config(TrainConfig(dataset=dataset, window=window))
+        resolve_config(DiLongTrainConfig(dataset=dataset, window=window))

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
 from predictors.data import catalog
+from predictors.data.root import DataRoot
 from predictors.data.windows import WindowConfig, Windows
 from predictors.dilong.crops import CropSpec, SceneMaps, to_meters
 from predictors.dilong.dataset import WindowDataset
@@ -43,7 +44,7 @@ CHECKPOINT_VERSION = 1
 
 
 @dataclass
-class TrainConfig:
+class DiLongTrainConfig:
     """One training run. ``preset`` fills model, crop and optimiser sizes (see `PRESETS`)."""
 
     preset: str = "cpu"  # "cpu" (minutes on 2 cores) or "paper" (the paper's sizes, for a GPU)
@@ -111,7 +112,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-def resolve_config(config: TrainConfig, overrides: dict[str, Any] | None = None) -> TrainConfig:
+def resolve_config(config: DiLongTrainConfig, overrides: dict[str, Any] | None = None) -> DiLongTrainConfig:
     """Fill preset values the caller did not set explicitly (``overrides`` = the explicit ones)."""
     if config.preset not in PRESETS:
         raise ValueError(f"unknown preset {config.preset!r}; expected one of {sorted(PRESETS)}")
@@ -135,10 +136,10 @@ def resolve_config(config: TrainConfig, overrides: dict[str, Any] | None = None)
             values[key] = value
     values["crop"] = {**preset["crop"][config.setting], **config.crop}
     values["model"] = {**preset["model"], **config.model}
-    return TrainConfig(**values)
+    return DiLongTrainConfig(**values)
 
 
-def model_config(config: TrainConfig, obs_len: int, pred_len: int) -> DiLongConfig:
+def model_config(config: DiLongTrainConfig, obs_len: int, pred_len: int) -> DiLongConfig:
     spec = crop_spec(config)
     base: dict[str, Any] = {"obs_len": obs_len, "pred_len": pred_len, "grid": spec.grid}
     if config.setting == "short":  # Y-Net's short-term sampling
@@ -151,7 +152,7 @@ def model_config(config: TrainConfig, obs_len: int, pred_len: int) -> DiLongConf
     return DiLongConfig(**values)
 
 
-def window_config(config: TrainConfig) -> WindowConfig:
+def window_config(config: DiLongTrainConfig) -> WindowConfig:
     """The setting's window preset with the config's ``window`` overrides."""
     known = {f.name for f in dataclasses.fields(WindowConfig)}
     unknown = sorted(set(config.window) - known)
@@ -160,7 +161,7 @@ def window_config(config: TrainConfig) -> WindowConfig:
     return WindowConfig.preset(config.setting, **config.window)
 
 
-def crop_spec(config: TrainConfig) -> CropSpec:
+def crop_spec(config: DiLongTrainConfig) -> CropSpec:
     known = {f.name for f in dataclasses.fields(CropSpec)}
     unknown = sorted(set(config.crop) - known)
     if unknown:
@@ -265,37 +266,37 @@ def validate(net: DiLongNet, dataset: WindowDataset, indices: np.ndarray, sample
 
 
 # --------------------------------------------------------------------------- training
-def _load_split(config: TrainConfig, split: str) -> Windows:
+def _load_split(config: DiLongTrainConfig, split: str, root: DataRoot) -> Windows:
     window = None if config.dataset == "sdd" else window_config(config)
-    return catalog.load_windows(TRAIN_DATASETS[config.dataset], config.setting, split, config.data_root,
-                                config=window)  # fmt: skip
+    return catalog.load_windows(TRAIN_DATASETS[config.dataset], config.setting, split, root, config=window)
 
 
-def _scene_maps(config: TrainConfig) -> SceneMaps:
+def _scene_maps(config: DiLongTrainConfig, root: DataRoot) -> SceneMaps:
     if config.dataset in ("sdd", "sdd-raw"):
         # a raw video without a mask trains unlabeled, as serving treats it; the processed splits need all
-        return SceneMaps.from_data_root(config.data_root, strict=config.dataset == "sdd")
-    return SceneMaps.from_catalog(config.data_root)
+        return SceneMaps.from_data_root(root, strict=config.dataset == "sdd")
+    return SceneMaps.from_catalog(root)
 
 
 def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 1]).permutation(n)
 
 
-def train(config: TrainConfig, resume: bool = False, progress: bool = True) -> Path:
+def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool = True) -> Path:
     """Run (or resume) training; returns the output folder. See the module docstring."""
     rank, world = _init_distributed(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_w = _load_split(config, "train")
-    val_w = _load_split(config, "val")
+    root = DataRoot.resolve(config.data_root)  # once: the splits and the maps read the same root
+    train_w = _load_split(config, "train", root)
+    val_w = _load_split(config, "val", root)
     if config.max_train_windows is not None:
         train_w = train_w.select(np.arange(min(len(train_w), config.max_train_windows)))
     spec = crop_spec(config)
     mcfg = model_config(config, train_w.obs_len, train_w.pred_len)
-    maps = _scene_maps(config)
+    maps = _scene_maps(config, root)
     train_ds = WindowDataset(train_w, maps, spec, augment=config.augment, seed=config.seed)
     val_ds = WindowDataset(val_w, maps, spec, augment=False, seed=config.seed)
     val_idx = np.random.default_rng([config.seed, 2]).permutation(len(val_w))[: config.val_max_windows]
