@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from predictors.atomic import atomic_path
+from predictors.data.errors import DataError, DataFormatError, DataNotFoundError
 
 log = logging.getLogger(__name__)
 
@@ -35,11 +36,19 @@ def default_cache_dir() -> Path:
 
 
 def file_digest(path: Path, chunk: int = 1 << 22) -> str:
-    """SHA-256 of a file's bytes."""
+    """SHA-256 of a file's bytes; a missing or unreadable input file is a clear `DataError`."""
+    path = Path(path)
+    if path.is_dir():
+        raise DataFormatError(path, "is a folder, not a file", expected="an input data file")
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
+    try:
+        with open(path, "rb") as fh:
+            while block := fh.read(chunk):
+                h.update(block)
+    except FileNotFoundError:
+        raise DataNotFoundError(f"input file {path} is missing") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read this input file ({exc.strerror or exc})") from None
     return h.hexdigest()
 
 
@@ -73,16 +82,34 @@ class ArrayCache:
         return self.folder / f"{kind}-{key}.npz"
 
     def load(self, kind: str, key: str) -> tuple[dict[str, np.ndarray], dict] | None:
-        """The arrays and metadata of an entry, None if absent; `CorruptCacheError` if damaged."""
+        """The arrays and metadata of an entry, None if absent; `CorruptCacheError` if damaged.
+
+        Any failure to read or check an entry (whatever the zip, npy or JSON reader raises on
+        damaged bytes) is a `CorruptCacheError`: an entry is either returned intact or refused.
+        """
         path = self.path(kind, key)
         if not path.is_file():
             return None
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                header = json.loads(bytes(npz["__header__"]).decode())
-                arrays = {name: npz[name] for name in header["digests"]}
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, EOFError) as exc:
+            return self._read_checked(path, key)
+        except CorruptCacheError:
+            raise
+        except Exception as exc:  # damaged bytes reach many readers' error types
             raise CorruptCacheError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
+
+    @staticmethod
+    def _read_checked(path: Path, key: str) -> tuple[dict[str, np.ndarray], dict]:
+        # The zip's CRC-32 of every member catches any single-bit flip in the stored bytes
+        # (npy headers included) before numpy parses them.
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+        if bad is not None:
+            raise CorruptCacheError(f"{path}: member {bad!r} fails its CRC check")
+        with np.load(path, allow_pickle=False) as npz:
+            header = json.loads(bytes(npz["__header__"]).decode())
+            if not isinstance(header, dict) or not isinstance(header.get("digests"), dict):
+                raise CorruptCacheError(f"{path}: header is not a mapping with 'digests'")
+            arrays = {name: npz[name] for name in header["digests"]}
         if header.get("format") != CACHE_FORMAT or header.get("key") != key:
             raise CorruptCacheError(
                 f"{path}: stale entry (format {header.get('format')}, key {header.get('key')})"
@@ -90,7 +117,10 @@ class ArrayCache:
         for name, digest in header["digests"].items():
             if _array_digest(arrays[name]) != digest:
                 raise CorruptCacheError(f"{path}: array {name!r} does not match its checksum")
-        return arrays, header.get("meta", {})
+        meta = header.get("meta", {})
+        if not isinstance(meta, dict):
+            raise CorruptCacheError(f"{path}: metadata is not a mapping")
+        return arrays, meta
 
     def save(self, kind: str, key: str, arrays: dict[str, np.ndarray], meta: dict | None = None) -> Path:
         path = self.path(kind, key)
@@ -118,7 +148,10 @@ class ArrayCache:
             found = self.load(kind, key)
         except CorruptCacheError as exc:
             log.warning("rebuilding cache entry: %s", exc)
-            self.path(kind, key).unlink(missing_ok=True)
+            try:
+                self.path(kind, key).unlink(missing_ok=True)
+            except OSError as err:  # a read-only cache: rebuild in memory, the save below will fail too
+                log.warning("could not delete the corrupt cache entry: %s", err)
             found = None
         if found is not None:
             return found[0], found[1], True

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from predictors.data import sdd, sdd_processed
 from predictors.data.cache import ArrayCache, cache_key
-from predictors.data.errors import DataNotFoundError
+from predictors.data.errors import DataFormatError, DataNotFoundError
 from predictors.data.root import DataRoot, DataRootLike, require_folder
 from predictors.data.scene import Scene
 from predictors.data.splits import IND_TEST_RECORDINGS, SDD_TEST_VIDEOS, SPLIT_NAMES, SplitSpec
@@ -172,9 +172,16 @@ def check_scene(scene_id: str, data_root: DataRootLike = None) -> None:
             raise DataNotFoundError(f"unknown synthetic scene {name!r}", ["plaza", "plaza-<seed>"])
         return
     files = scene_input_files(scene_id, data_root)
-    if not files or not all(f.is_file() for f in files):
+    folders = [f for f in files if f.is_dir()]
+    if folders:
+        raise DataFormatError(
+            folders[0], "is a folder, not a file", expected=f"an input file of scene {scene_id!r}"
+        )
+    missing = [f for f in files if not f.is_file()]
+    if not files or missing:
+        detail = f" ({missing[0]} is missing)" if missing else ""
         raise DataNotFoundError(
-            f"scene {scene_id!r} is not under the data root", list_scenes(dataset, data_root)
+            f"scene {scene_id!r} is not under the data root{detail}", list_scenes(dataset, data_root)
         )
 
 

@@ -33,3 +33,27 @@ class DataNotFoundError(DataError, FileNotFoundError):
             shown = ", ".join(names[:40]) + (f", ... ({len(names)} in all)" if len(names) > 40 else "")
             text += f". Available: {shown if names else 'none'}"
         super().__init__(text)
+
+
+def read_text(path: str | Path, encoding: str = "utf-8", what: str = "UTF-8 text") -> str:
+    """A text file's contents; undecodable bytes raise a `DataFormatError` naming the file and line."""
+    path = Path(path)
+    if path.is_dir():
+        raise DataFormatError(path, "is a folder, not a file", expected=what)
+    return decode_text(path, path.read_bytes(), encoding, what)
+
+
+def decode_text(path: str | Path, data: bytes, encoding: str = "utf-8", what: str = "UTF-8 text") -> str:
+    """``data`` (the bytes of ``path``) decoded; a decode error names the file, line and byte."""
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        byte = data[exc.start : exc.start + 1]
+        name = "UTF-8" if encoding.lower().replace("_", "-") in ("utf-8", "utf8", "utf-8-sig") else encoding
+        raise DataFormatError(
+            path,
+            f"byte {byte!r} at offset {exc.start} is not {name} ({exc.reason})",
+            line=line,
+            expected=what,
+        ) from None

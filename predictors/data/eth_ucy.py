@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from predictors.data.errors import DataFormatError, DataNotFoundError
+from predictors.data.errors import DataFormatError, DataNotFoundError, read_text
 from predictors.data.scene import PEDESTRIAN, Scene, Track
 
 SGAN_FOLDER = "sgan_format_socialimplicit"
@@ -45,6 +45,7 @@ ETH_UCY_FOLDS: dict[str, tuple[str, ...]] = {
 }
 
 _PARTS = {"all": ("all_data", ""), "train": ("train", "_train"), "val": ("val", "_val")}
+_INT_LIMIT = 2**53  # larger integers are not exact in float64
 _EXPECTED = (
     "4 whitespace-separated numbers per line: frame ped_id x y (frame a multiple of 10, x y in metres)"
 )
@@ -136,39 +137,45 @@ def _read_rows(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames // 10, ids, (n, 2) xy) of a file, checked line by line (the files are small)."""
     rows: list[tuple[int, int, float, float]] = []
     seen: set[tuple[int, int]] = set()
-    with path.open() as f:
-        for line_no, line in enumerate(f, start=1):
-            fields = line.split()
-            if not fields:
-                continue
-            if len(fields) != 4:
-                raise DataFormatError(path, f"{len(fields)} fields", line=line_no, expected=_EXPECTED)
-            try:
-                frame, pid, x, y = (float(v) for v in fields)
-            except ValueError:
-                raise DataFormatError(
-                    path, f"non-numeric field in {line.strip()!r}", line=line_no, expected=_EXPECTED
-                ) from None
-            if not (frame.is_integer() and pid.is_integer() and math.isfinite(x) and math.isfinite(y)):
-                raise DataFormatError(
-                    path,
-                    "frame and ped_id must be integers, x and y finite",
-                    line=line_no,
-                    expected=_EXPECTED,
-                )
-            if int(frame) % FRAME_STEP:
-                raise DataFormatError(
-                    path,
-                    f"frame {int(frame)} is not a multiple of {FRAME_STEP}",
-                    line=line_no,
-                    expected=_EXPECTED,
-                )
-            key = (int(pid), int(frame))
-            if key in seen:
-                raise DataFormatError(path, f"ped {key[0]} appears twice at frame {key[1]}", line=line_no)
-            seen.add(key)
-            rows.append((int(frame) // FRAME_STEP, int(pid), x, y))
+    text = read_text(path, what="UTF-8 text: " + _EXPECTED)
+    for line_no, line in enumerate(text.splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 4:
+            raise DataFormatError(path, f"{len(fields)} fields", line=line_no, expected=_EXPECTED)
+        try:
+            frame, pid, x, y = (float(v) for v in fields)
+        except ValueError:
+            raise DataFormatError(
+                path, f"non-numeric field in {line.strip()!r}", line=line_no, expected=_EXPECTED
+            ) from None
+        if not (frame.is_integer() and pid.is_integer() and math.isfinite(x) and math.isfinite(y)):
+            raise DataFormatError(
+                path,
+                "frame and ped_id must be integers, x and y finite",
+                line=line_no,
+                expected=_EXPECTED,
+            )
+        if frame < 0:
+            raise DataFormatError(path, f"frame {frame:g} is negative", line=line_no, expected=_EXPECTED)
+        if frame >= _INT_LIMIT or abs(pid) >= _INT_LIMIT:
+            raise DataFormatError(
+                path, f"frame {frame:g} / ped_id {pid:g} is out of range", line=line_no, expected=_EXPECTED
+            )
+        if int(frame) % FRAME_STEP:
+            raise DataFormatError(
+                path,
+                f"frame {int(frame)} is not a multiple of {FRAME_STEP}",
+                line=line_no,
+                expected=_EXPECTED,
+            )
+        key = (int(pid), int(frame))
+        if key in seen:
+            raise DataFormatError(path, f"ped {key[0]} appears twice at frame {key[1]}", line=line_no)
+        seen.add(key)
+        rows.append((int(frame) // FRAME_STEP, int(pid), x, y))
     if not rows:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
+        raise DataFormatError(path, "empty file: no rows", line=1, expected=_EXPECTED)
     frames, ids, xs, ys = zip(*rows, strict=True)
     return np.array(frames, np.int64), np.array(ids, np.int64), np.column_stack([xs, ys]).astype(np.float64)

@@ -13,6 +13,8 @@ from predictors.data.errors import DataFormatError, DataNotFoundError
 
 def image_size(path: Path) -> tuple[int, int]:
     """(height, width) from the file header, without decoding the pixels."""
+    if path.is_dir():
+        raise DataFormatError(path, "is a folder, not a file", expected="an image file")
     if not path.is_file():
         raise DataNotFoundError(f"image {path} does not exist")
     try:

@@ -32,6 +32,7 @@ Split used by Y-Net and Goal-SAR: recordings 00-06 test, 07-32 train (`IND_TEST_
 from __future__ import annotations
 
 import csv
+import io
 import os
 import re
 import warnings
@@ -41,7 +42,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from predictors.data.errors import DataFormatError, DataNotFoundError
+from predictors.data.errors import DataFormatError, DataNotFoundError, read_text
 from predictors.data.scene import AGENT_CLASSES, Scene, Track
 
 #: The background PNG is the orthophoto downscaled by this factor (drone-dataset-tools, inD).
@@ -69,6 +70,7 @@ RECORDING_META_COLUMNS = ("frameRate", "orthoPxToMeter")
 
 _FILE_KINDS = ("recordingMeta.csv", "tracksMeta.csv", "tracks.csv", "background.png")
 _TRACKS_FILE = re.compile(r"^(\d{2})_tracks\.csv$")
+_INT_LIMIT = 2**53  # larger integers are not exact in float64 (the parser's type)
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -124,6 +126,8 @@ def load_recording(
     rid = _normalise_id(recording_id, folder)
     paths = {kind: folder / f"{rid}_{kind}" for kind in _FILE_KINDS}
     for path in paths.values():
+        if path.is_dir():
+            raise DataFormatError(path, "is a folder, not a file", expected=f"inD recording {rid}'s files")
         if not path.is_file():
             raise DataNotFoundError(
                 f"inD recording {rid}: {path} is missing; complete recordings in {folder}",
@@ -224,13 +228,13 @@ def _read_csv_rows(
     path: Path, required: Sequence[str], expected: str
 ) -> tuple[list[str], list[tuple[int, list[str]]]]:
     """(header, [(line number, fields)]) of a small CSV, checking required columns and field counts."""
-    with path.open(newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f)
-        header = [h.strip() for h in next(reader, [])]
-        if not header:
-            raise DataFormatError(path, "empty file", line=1, expected=expected)
-        _check_header(path, header, required, expected)
-        rows = list(_checked_rows(reader, header, path, expected))
+    text = read_text(path, encoding="utf-8-sig", what="UTF-8 CSV: " + expected)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = [h.strip() for h in next(reader, [])]
+    if not header:
+        raise DataFormatError(path, "empty file", line=1, expected=expected)
+    _check_header(path, header, required, expected)
+    rows = list(_checked_rows(reader, header, path, expected))
     return header, rows
 
 
@@ -294,11 +298,16 @@ def _read_tracks(path: Path, tracks_meta: dict[int, dict], wanted: frozenset[str
     cols = _read_numeric_columns(path, TRACKS_COLUMNS)
     tid, frame, x, y = (cols[c] for c in TRACKS_COLUMNS)
     for name, values in (("trackId", tid), ("frame", frame)):
-        bad = np.flatnonzero(values != np.round(values))
+        bad = np.flatnonzero((values != np.round(values)) | ~(np.abs(values) < _INT_LIMIT))
         if bad.size:
             raise DataFormatError(
                 path, f"{name} {float(values[bad[0]]):g} is not an integer", line=_row_line(path, bad[0])
             )
+    bad = np.flatnonzero(frame < 0)
+    if bad.size:
+        raise DataFormatError(
+            path, f"frame {frame[bad[0]]:g} is negative", line=_row_line(path, bad[0]), expected="frame >= 0"
+        )
     bad = np.flatnonzero(~(np.isfinite(x) & np.isfinite(y)))
     if bad.size:
         raise DataFormatError(path, "xCenter/yCenter is not finite", line=_row_line(path, bad[0]))
@@ -393,6 +402,14 @@ def _checked_rows(reader, header: list[str], path: Path, expected: str):
 
 def _scan_for_error(path: Path, header: list[str], names: Sequence[str], expected: str) -> None:
     """Raise a DataFormatError for the first malformed line, if any (slow; only on the error path)."""
+    try:
+        _scan_lines(path, header, names, expected)
+    except UnicodeDecodeError:
+        read_text(path, encoding="utf-8-sig", what="UTF-8 CSV")  # raises, naming the line
+        raise
+
+
+def _scan_lines(path: Path, header: list[str], names: Sequence[str], expected: str) -> None:
     idx = [(n, header.index(n)) for n in names]
     with path.open(newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)

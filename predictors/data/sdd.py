@@ -15,13 +15,14 @@ Positions are box centres, converted to metres with the video's scale from
 from __future__ import annotations
 
 import io
+import math
 import re
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from predictors.data.errors import DataFormatError, DataNotFoundError
+from predictors.data.errors import DataFormatError, DataNotFoundError, read_text
 from predictors.data.images import image_size, read_image, read_label_map
 from predictors.data.root import require_folder
 from predictors.data.scene import AGENT_CLASSES, SEMANTIC_CLASSES, Scene, Track
@@ -31,6 +32,7 @@ ANNOTATION_FORMAT = (
     '10 space-separated fields: track_id xmin ymin xmax ymax frame lost occluded generated "Label" '
     f"with integer fields and Label one of {', '.join(AGENT_CLASSES)}"
 )
+_INT_LIMIT = 2**53  # integers above this are not exact in float64 (the fast parser's type)
 _LABEL_RE = re.compile(rb'"([^"\n]*)"[ \t\r]*$', re.MULTILINE)
 
 
@@ -69,38 +71,80 @@ def _video_sort_key(video_id: str) -> tuple[str, int]:
 
 
 # --------------------------------------------------------------------------- scales
+SCALES_FORMAT = "<scene>: <videoN>: {scale: <metres per pixel, a positive number>, certainty: ...}"
+
+
 def load_scales(root: Path) -> dict[str, float]:
     """Metres per pixel per video id from ``sdd/estimated_scales.yaml``."""
     path = require_folder(root, "sdd") / "estimated_scales.yaml"
     if not path.is_file():
         raise DataNotFoundError(f"{path} is missing: SDD needs it for metres per pixel")
+    text = read_text(path, what="UTF-8 YAML")
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise DataFormatError(path, f"not valid YAML: {exc}") from None
-    scales: dict[str, float] = {}
+    return parse_scales(path, text, raw)
+
+
+def parse_scales(path: Path, text: str, raw: object) -> dict[str, float]:
+    """Check the ``scene -> videoN -> {scale}`` structure of a loaded scales YAML and flatten it."""
+
+    def fail(message: str, keys: tuple = ()) -> DataFormatError:
+        return DataFormatError(path, message, line=_yaml_key_line(text, keys), expected=SCALES_FORMAT)
+
+    if raw is None:
+        raise fail("empty file: no scenes")
     if not isinstance(raw, dict):
-        raise DataFormatError(
-            path, "top level is not a mapping", expected="<scene>: <videoN>: scale: <float>"
-        )
+        raise fail(f"top level is a {type(raw).__name__}, not a mapping of scenes")
+    scales: dict[str, float] = {}
     for scene, videos in raw.items():
-        for video, entry in (videos or {}).items():
+        if not isinstance(videos, dict):
+            raise fail(f"scene {scene!r} maps to {videos!r}, not to its videos", (scene,))
+        for video, entry in videos.items():
+            key = f"{scene}/{video}"
+            if not (isinstance(video, str) and re.fullmatch(r"video\d+", video)):
+                raise fail(f"{scene}: key {video!r} is not a video name", (scene, video))
+            if not isinstance(entry, dict) or "scale" not in entry:
+                raise fail(f"{key} has no 'scale' entry (found {entry!r})", (scene, video))
+            value = entry["scale"]
             try:
-                value = float(entry["scale"])
-            except (TypeError, KeyError, ValueError):
-                raise DataFormatError(
-                    path, f"{scene}/{video} has no numeric 'scale'", expected="scale: <metres per pixel>"
+                if isinstance(value, bool):
+                    raise TypeError
+                value = float(value)
+            except (TypeError, ValueError):
+                raise fail(
+                    f"{key} scale {entry['scale']!r} is not a number", (scene, video, "scale")
                 ) from None
-            if not value > 0:
-                raise DataFormatError(path, f"{scene}/{video} scale {value} is not positive")
-            scales[f"{scene}/{video}"] = value
+            if not (math.isfinite(value) and value > 0):
+                raise fail(f"{key} scale {value} is not a positive finite number", (scene, video, "scale"))
+            scales[key] = value
     return scales
+
+
+def _yaml_key_line(text: str, keys: tuple) -> int | None:
+    """1-based line of the nested mapping key ``keys`` in a YAML text (None if not found)."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return None
+    line = None
+    for key in keys:
+        if not isinstance(node, yaml.MappingNode):
+            break
+        for k, v in node.value:
+            if k.value == str(key):
+                line, node = k.start_mark.line + 1, v
+                break
+        else:
+            break
+    return line
 
 
 def load_h_ratios(path: Path) -> dict[str, float]:
     """Version-A metres-per-pixel ratios from an ``H_SDD.txt`` table, keyed ``gates_2``."""
     ratios: dict[str, float] = {}
-    lines = path.read_text().splitlines()
+    lines = read_text(path, what="a UTF-8 tab-separated table").splitlines()
     if not lines:
         raise DataFormatError(path, "empty file", expected="a tab-separated table with a header row")
     header = lines[0].split("\t")
@@ -117,9 +161,12 @@ def load_h_ratios(path: Path) -> dict[str, float]:
         if cols[i_version].strip() != "A":
             continue
         try:
-            ratios[cols[i_file].strip().removesuffix(".jpg")] = float(cols[i_ratio])
+            ratio = float(cols[i_ratio])
         except ValueError:
             raise DataFormatError(path, f"Ratio {cols[i_ratio]!r} is not a number", line=n) from None
+        if not (math.isfinite(ratio) and ratio > 0):
+            raise DataFormatError(path, f"Ratio {cols[i_ratio]!r} is not a positive finite number", line=n)
+        ratios[cols[i_file].strip().removesuffix(".jpg")] = ratio
     return ratios
 
 
@@ -130,7 +177,11 @@ def read_annotations(path: Path) -> dict[str, np.ndarray]:
     ``label`` is an index into ``AGENT_CLASSES``. The fast path is numpy's C parser; when it
     fails, a line-by-line pass finds the first bad line and names it.
     """
+    if path.is_dir():
+        raise DataFormatError(path, "is a folder, not a file", expected=ANNOTATION_FORMAT)
     data = path.read_bytes()
+    if not data.strip():
+        raise DataFormatError(path, "empty file: no annotation rows", line=1, expected=ANNOTATION_FORMAT)
     try:
         numeric = np.loadtxt(io.BytesIO(data), usecols=range(9), dtype=np.float64, ndmin=2, comments=None)
         labels = _LABEL_RE.findall(data)
@@ -138,11 +189,12 @@ def read_annotations(path: Path) -> dict[str, np.ndarray]:
         if len(labels) != numeric.shape[0] or numeric.shape[0] != n_lines:
             raise ValueError("label count")
         codes = _label_codes(labels)
-        if not np.array_equal(numeric, np.round(numeric)):
-            raise ValueError("non-integer")
-    except (ValueError, KeyError):
+        if not np.array_equal(numeric, np.round(numeric)) or np.abs(numeric).max() >= _INT_LIMIT:
+            raise ValueError("non-integer or out of range")  # inf, nan, 1.5, 1e30
+    except (ValueError, KeyError) as exc:
         _raise_first_bad_line(path, data)
-        raise  # unreachable unless the slow pass disagrees: re-raise the original error
+        # Only when the slow pass finds nothing the fast one refused (not expected): still name the file.
+        raise DataFormatError(path, f"could not be parsed ({exc})", expected=ANNOTATION_FORMAT) from None
     cols = numeric.astype(np.int64)
     out = {
         "track_id": cols[:, 0],
@@ -156,6 +208,13 @@ def read_annotations(path: Path) -> dict[str, np.ndarray]:
         "generated": cols[:, 8],
         "label": codes,
     }
+    for name in ("track_id", "frame"):
+        bad = np.flatnonzero(out[name] < 0)
+        if bad.size:
+            line = _data_line_number(data, int(bad[0]))
+            raise DataFormatError(
+                path, f"{name} {out[name][bad[0]]} is negative", line=line, expected=f"{name} >= 0"
+            )
     for flag in ("lost", "occluded", "generated"):
         bad = np.flatnonzero((out[flag] != 0) & (out[flag] != 1))
         if bad.size:
@@ -200,11 +259,15 @@ def _raise_first_bad_line(path: Path, data: bytes) -> None:
             strict=True,
         ):
             try:
-                int(value)
+                number = int(value)
             except ValueError:
                 raise DataFormatError(
                     path, f"{name} {value!r} is not an integer", line=n, expected=ANNOTATION_FORMAT
                 ) from None
+            if abs(number) >= _INT_LIMIT:
+                raise DataFormatError(
+                    path, f"{name} {value} is out of range", line=n, expected=ANNOTATION_FORMAT
+                )
         label = fields[9]
         if not (label.startswith('"') and label.endswith('"')) or label.strip('"') not in AGENT_CLASSES:
             raise DataFormatError(path, f"unknown label {label}", line=n, expected=ANNOTATION_FORMAT)
@@ -273,6 +336,8 @@ def load_scene(root: Path, video_id: str, scales: dict[str, float] | None = None
     vid = f"{scene_name}/{video}"
     folder = require_folder(root, "sdd") / scene_name / video
     ann = folder / "annotations.txt"
+    if ann.is_dir():
+        raise DataFormatError(ann, "is a folder, not a file", expected=ANNOTATION_FORMAT)
     if not ann.is_file():
         raise DataNotFoundError(f"SDD video {vid!r} has no annotations at {ann}", list_videos(root))
     scales = load_scales(root) if scales is None else scales

@@ -15,11 +15,12 @@ Each window's neighbours are the other windows of the same video recorded at the
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
 import numpy as np
 
-from predictors.data.errors import DataFormatError, DataNotFoundError
+from predictors.data.errors import DataFormatError, DataNotFoundError, read_text
 from predictors.data.root import require_folder
 from predictors.data.scene import FrameIndex, Track
 from predictors.data.sdd import SDD_FPS, load_h_ratios, video_id_from_key
@@ -28,24 +29,30 @@ from predictors.data.windows import WindowConfig, Windows, concatenate, gather_n
 LONG_DIR = "ynet_pickles_pixels"
 SHORT_DIR = "ynet_trajnet_split_socialvae_metres"
 SPLITS = ("train", "test")
+_INT_LIMIT = 2**53  # larger integers are not exact in float64
+
+
+def h_ratio_file(root: Path) -> Path:
+    """The H_SDD.txt the ratios are read from: the SocialVAE copy's, else ``sdd/H_SDD.txt``."""
+    for path in (root / "sdd_processed" / SHORT_DIR / "H_SDD.txt", root / "sdd" / "H_SDD.txt"):
+        if path.exists():
+            return path
+    raise DataNotFoundError(
+        f"no H_SDD.txt under {root}/sdd_processed/{SHORT_DIR} or {root}/sdd: the processed SDD splits need "
+        "it for the metres-per-pixel ratio of each video (copy it from the SDD release's H_SDD.txt)"
+    )
 
 
 def h_ratios(root: Path) -> dict[str, float]:
     """Version-A ratios (metres per pixel) keyed ``gates_2``, from the first H_SDD.txt found."""
-    for path in (root / "sdd_processed" / SHORT_DIR / "H_SDD.txt", root / "sdd" / "H_SDD.txt"):
-        if path.is_file():
-            return load_h_ratios(path)
-    raise DataNotFoundError(
-        f"no H_SDD.txt under {root}/sdd_processed/{SHORT_DIR} or {root}/sdd: it gives the metres-per-pixel "
-        "ratio of each video"
-    )
+    return load_h_ratios(h_ratio_file(root))
 
 
 def available_splits(root: Path, setting: str) -> list[str]:
     """Which of train/test exist for a setting under this data root."""
     base = root / "sdd_processed"
     if setting == "long":
-        return [s for s in SPLITS if (base / LONG_DIR / f"{s}_longterm.csv").is_file()]
+        return [s for s in SPLITS if (base / LONG_DIR / f"{s}_longterm.csv").exists()]
     if setting == "short":
         return [s for s in SPLITS if any((base / SHORT_DIR / s).glob("*.txt"))]
     raise ValueError(f"unknown setting {setting!r}; expected 'long' or 'short'")
@@ -60,55 +67,58 @@ def input_files(root: Path, setting: str, split: str) -> list[Path]:
         files = sorted((base / SHORT_DIR / split).glob("*.txt"))
     else:
         raise ValueError(f"unknown setting {setting!r}; expected 'long' or 'short'")
-    files = [f for f in files if f.is_file()]
+    files = [f for f in files if f.exists()]  # a folder in a file's place is reported when read
     if not files:
         raise DataNotFoundError(
             f"no SDD {setting}-term {split} split under {base}",
             [f"{setting}/{s}" for s in available_splits(root, setting)],
         )
-    ratio_file = base / SHORT_DIR / "H_SDD.txt"
-    return [*files, ratio_file if ratio_file.is_file() else root / "sdd" / "H_SDD.txt"]
+    return [*files, h_ratio_file(root)]
 
 
 def read_longterm_csv(path: Path, ratios: dict[str, float], config: WindowConfig) -> Windows:
     """Y-Net long-term windows (pixels) -> `Windows` in metres."""
-    with open(path, newline="") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
+    text = read_text(path, what="UTF-8 CSV with a header trackId,frame,x,y,sceneId,metaId")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise DataFormatError(
+            path, "empty file", expected="a header trackId,frame,x,y,sceneId,metaId"
+        ) from None
+    need = ("trackId", "frame", "x", "y", "sceneId", "metaId")
+    missing = [c for c in need if c not in header]
+    if missing:
+        raise DataFormatError(path, f"header lacks {missing}", line=1, expected=f"columns {', '.join(need)}")
+    col = [header.index(c) for c in need]
+    track, frame, xy, scene, meta, line = [], [], [], [], [], []
+    for n, row in enumerate(reader, start=2):
+        if not row:
+            continue
+        if len(row) != len(header):
             raise DataFormatError(
-                path, "empty file", expected="a header trackId,frame,x,y,sceneId,metaId"
-            ) from None
-        need = ("trackId", "frame", "x", "y", "sceneId", "metaId")
-        missing = [c for c in need if c not in header]
-        if missing:
-            raise DataFormatError(
-                path, f"header lacks {missing}", line=1, expected=f"columns {', '.join(need)}"
+                path, f"{len(row)} fields", line=n, expected=f"{len(header)} comma-separated"
             )
-        col = [header.index(c) for c in need]
-        track, frame, xy, scene, meta, line = [], [], [], [], [], []
-        for n, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) != len(header):
+        try:
+            values = [float(row[c]) for c in col[:4]] + [float(row[col[5]])]
+        except ValueError:
+            raise DataFormatError(
+                path,
+                f"non-numeric field in {row!r}",
+                line=n,
+                expected="numeric trackId, frame, x, y, metaId",
+            ) from None
+        for name, value in zip(("trackId", "frame", "metaId"), values[:2] + values[4:], strict=True):
+            if not (value.is_integer() and abs(value) < _INT_LIMIT):
                 raise DataFormatError(
-                    path, f"{len(row)} fields", line=n, expected=f"{len(header)} comma-separated"
+                    path, f"{name} {value:g} is not an integer", line=n, expected="integer ids and frames"
                 )
-            try:
-                track.append(int(float(row[col[0]])))
-                frame.append(int(float(row[col[1]])))
-                xy.append((float(row[col[2]]), float(row[col[3]])))
-                meta.append(int(float(row[col[5]])))
-            except ValueError:
-                raise DataFormatError(
-                    path,
-                    f"non-numeric field in {row!r}",
-                    line=n,
-                    expected="numeric trackId, frame, x, y, metaId",
-                ) from None
-            scene.append(row[col[4]])
-            line.append(n)
+        track.append(int(values[0]))
+        frame.append(int(values[1]))
+        xy.append((values[2], values[3]))
+        meta.append(int(values[4]))
+        scene.append(row[col[4]])
+        line.append(n)
     px = np.asarray(xy, np.float64).reshape(-1, 2)
     scene_arr = np.asarray(scene)
     scale = _scene_scales(path, scene_arr, ratios)
@@ -133,6 +143,12 @@ def read_trajnet_folder(folder: Path, ratios: dict[str, float], config: WindowCo
     parts = []
     for path in files:
         key = path.stem
+        if path.is_dir():
+            raise DataFormatError(path, "is a folder, not a file", expected="4 numeric columns: frame id x y")
+        if not path.read_bytes().strip():
+            raise DataFormatError(
+                path, "empty file: no rows", line=1, expected="4 numeric columns: frame id x y"
+            )
         try:
             arr = np.loadtxt(path, dtype=np.float64, ndmin=2)
         except ValueError as exc:
@@ -144,8 +160,15 @@ def read_trajnet_folder(folder: Path, ratios: dict[str, float], config: WindowCo
         scene_arr = np.full(n, key)
         scale = _scene_scales(path, scene_arr, ratios)
         ids = arr[:, 1]
-        if not np.array_equal(ids, np.round(ids)):
-            raise DataFormatError(path, "non-integer window id", expected="integer ids")
+        for name, values in (("frame", arr[:, 0]), ("id", ids)):
+            bad = np.flatnonzero((values != np.round(values)) | ~(np.abs(values) < _INT_LIMIT))
+            if bad.size:
+                raise DataFormatError(
+                    path,
+                    f"{name} {values[bad[0]]:g} is not an integer",
+                    line=_txt_line_number(path, int(bad[0])),
+                    expected="integer frame and id: frame id x y",
+                )
         parts.append(
             rows_to_windows(
                 path,
@@ -160,6 +183,17 @@ def read_trajnet_folder(folder: Path, ratios: dict[str, float], config: WindowCo
             )
         )
     return concatenate(parts)
+
+
+def _txt_line_number(path: Path, row: int) -> int:
+    """1-based file line of data row ``row`` (0-based) of a txt read by ``np.loadtxt``."""
+    seen = -1
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
+        if line.split("#", 1)[0].strip():
+            seen += 1
+            if seen == row:
+                return n
+    return row + 1
 
 
 def _raise_bad_txt_line(path: Path) -> None:
@@ -179,7 +213,7 @@ def _raise_bad_txt_line(path: Path) -> None:
 
 def _scene_scales(path: Path, scene: np.ndarray, ratios: dict[str, float]) -> np.ndarray:
     keys = np.unique(scene)
-    missing = [k for k in keys if k not in ratios]
+    missing = [str(k) for k in keys if k not in ratios]
     if missing:
         raise DataNotFoundError(f"{path}: no metres-per-pixel ratio in H_SDD.txt for {missing}", ratios)
     lut = {k: ratios[k] for k in keys}
