@@ -1,7 +1,10 @@
 """Action types: how a normalised action in [-1, 1]^2 becomes the robot's velocity command.
 
 Both apply the configured speed and acceleration limits, so the physics only ever sees
-feasible commands. NaN or infinite actions are rejected, never passed on to pymunk.
+feasible commands. An action must be a real numeric array (integer or float) of the action
+space's shape (2,) and finite: complex, string, boolean or object arrays, other shapes and NaN or
+infinite values are refused with a ValueError, never cast (a complex action would lose its
+imaginary part) or passed on to pymunk.
 """
 
 from __future__ import annotations
@@ -9,14 +12,35 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
+#: Shape of every action (both action types' spaces are [-1, 1]^2).
+ACTION_SHAPE = (2,)
+
 
 def _checked(action: np.ndarray) -> np.ndarray:
-    a = np.asarray(action, dtype=np.float64)
-    if a.shape != (2,):
-        raise ValueError(f"action must have shape (2,), got {a.shape}")
+    """``action`` as float64 clipped to [-1, 1]; a one-sentence ValueError for anything else."""
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError):  # ragged nesting and the like
+        raise ValueError(
+            f"action must be a real numeric array of shape {ACTION_SHAPE}, got {type(action).__name__} "
+            f"{_short(action)}"
+        ) from None
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(
+            f"action must be a real numeric array (integers or floats) of shape {ACTION_SHAPE}, got "
+            f"dtype {raw.dtype} {_short(action)}"
+        )
+    if raw.shape != ACTION_SHAPE:
+        raise ValueError(f"action must have shape {ACTION_SHAPE}, got {raw.shape}")
+    a = raw.astype(np.float64)
     if not np.isfinite(a).all():
         raise ValueError(f"action must be finite, got {a.tolist()}")
     return np.clip(a, -1.0, 1.0)
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 class _ActionType:
@@ -28,7 +52,7 @@ class _ActionType:
 
     @property
     def space(self) -> spaces.Box:
-        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        return spaces.Box(-1.0, 1.0, shape=ACTION_SHAPE, dtype=np.float32)
 
 
 class HolonomicAction(_ActionType):

@@ -2,12 +2,16 @@
 
 As in highway-env, ``DiLongCrowdEnv.default_config()`` returns the dict below; ``gymnasium.make(
 "DiLongCrowd-v0", config={...})`` and ``reset(options={"config": {...}})`` merge overrides into
-it. Unknown keys and values of the wrong type or range are rejected with the key's full path.
+it. Unknown keys and values of the wrong type or range are rejected with the key's full path;
+``predictor_kwargs`` a predictor's constructor does not take are rejected by `build_predictor`,
+naming the key and the arguments it accepts.
 """
 
 from __future__ import annotations
 
 import copy
+import inspect
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -131,6 +135,14 @@ def validate_config(config: Mapping[str, Any]) -> None:
         value = _get(config, key)
         if value not in choices:
             raise ConfigError(f"config {key!r} must be one of {choices}, got {value!r}")
+    kwargs = config["predictor_kwargs"]
+    if not isinstance(kwargs, Mapping) or not all(isinstance(k, str) for k in kwargs):
+        raise ConfigError(
+            f"config 'predictor_kwargs' must be a mapping of argument names to values, got {kwargs!r}"
+        )
+    clash = sorted(set(kwargs) & set(SETTING_ARGUMENTS))
+    if clash:
+        raise ConfigError(f"config 'predictor_kwargs' cannot set {clash}: they come from 'forecast.setting'")
     scene = config["scene"]
     if not (isinstance(scene, str) and scene) and not (
         isinstance(scene, list | tuple) and scene and all(isinstance(s, str) and s for s in scene)
@@ -193,6 +205,55 @@ def validate_config(config: Mapping[str, Any]) -> None:
         )
     if config["reactive"]["release_distance"] < config["reactive"]["trigger_distance"]:
         raise ConfigError("config 'reactive.release_distance' must be >= 'reactive.trigger_distance'")
+
+
+#: Predictor arguments the env fills from ``forecast.setting`` (not settable in predictor_kwargs).
+SETTING_ARGUMENTS = ("fps", "obs_len", "pred_len")
+#: Predictors whose registered factory is a lazy ``**kwargs`` wrapper: the class it builds.
+_LAZY_PREDICTORS = {"dilong": ("predictors.dilong.serving", "DiLongPredictor")}
+#: How Python words a call whose arguments do not fit the signature.
+_CALL_MISMATCH = re.compile(
+    r"unexpected keyword argument|missing \d+ required|takes \d+ positional|got multiple values|"
+    r"takes no arguments|positional-only"
+)
+
+
+def build_predictor(name: str, setting: Any, kwargs: Mapping[str, Any]):
+    """``make_predictor(name, setting=setting, **kwargs)``, with arguments that do not fit its
+    constructor refused as a `ConfigError` naming ``predictor_kwargs`` and the accepted arguments.
+    """
+    from predictors.registry import make_predictor
+
+    try:
+        return make_predictor(name, setting=setting, **kwargs)
+    except TypeError as exc:
+        if not _CALL_MISMATCH.search(str(exc)):
+            raise  # a TypeError inside the constructor: a bug, not the config's
+        accepted = [a for a in predictor_arguments(name) if a not in SETTING_ARGUMENTS]
+        raise ConfigError(
+            f"config 'predictor_kwargs' {dict(kwargs)!r} does not fit predictor {name!r} ({exc}); "
+            f"it accepts: {', '.join(accepted) if accepted else 'no extra arguments'}"
+        ) from None
+
+
+def predictor_arguments(name: str) -> list[str]:
+    """Keyword arguments a registered predictor's constructor takes (including fps, obs_len, pred_len)."""
+    import importlib
+
+    from predictors import registry
+
+    target = registry._FACTORIES.get(name)  # the registry has no public accessor of factories
+    if name in _LAZY_PREDICTORS:
+        module, attr = _LAZY_PREDICTORS[name]
+        target = getattr(importlib.import_module(module), attr)
+    if target is None:
+        return []
+    try:
+        params = inspect.signature(target).parameters.values()
+    except (TypeError, ValueError):
+        return []
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return [p.name for p in params if p.kind in kinds and p.name != "self"]
 
 
 def _check_types(reference: Mapping[str, Any], config: Mapping[str, Any], path: str) -> None:

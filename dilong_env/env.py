@@ -20,9 +20,15 @@ import gymnasium as gym
 import numpy as np
 
 from dilong_env.actions import make_action_type
-from dilong_env.config import DEFAULT_CONFIG, ConfigError, merge_config, validate_config
+from dilong_env.config import DEFAULT_CONFIG, ConfigError, build_predictor, merge_config, validate_config
 from dilong_env.episode_stats import EpisodeStats
-from dilong_env.episodes import Episode, ReplayWithFreeStartGoal, replace_episodes, sample_random_episode
+from dilong_env.episodes import (
+    Episode,
+    ReplayWithFreeStartGoal,
+    check_episode,
+    replace_episodes,
+    sample_random_episode,
+)
 from dilong_env.forecasting import ForecastSet, PositionLog, online_history, select_forecasts
 from dilong_env.guidance import Route
 from dilong_env.observations import ObservationInputs, make_observation_type
@@ -33,7 +39,6 @@ from dilong_env.world import Contact, World
 from predictors.data import catalog
 from predictors.data.root import DataRoot
 from predictors.protocol import SETTINGS
-from predictors.registry import make_predictor
 
 AgentState = tuple[np.ndarray, np.ndarray, np.ndarray]  # replay idx (n,), positions (n, 2), velocities
 
@@ -117,9 +122,7 @@ class DiLongCrowdEnv(gym.Env):
         self.setting = SETTINGS[config["forecast"]["setting"]]
         self.predictor = None
         if config["predictor"] != "none":
-            self.predictor = make_predictor(
-                config["predictor"], setting=self.setting, **config["predictor_kwargs"]
-            )
+            self.predictor = build_predictor(config["predictor"], self.setting, config["predictor_kwargs"])
             if config["observation"]["horizon_steps"] > self.predictor.pred_len:
                 raise ConfigError(
                     f"config 'observation.horizon_steps' ({config['observation']['horizon_steps']}) exceeds "
@@ -211,9 +214,16 @@ class DiLongCrowdEnv(gym.Env):
             raise ValueError(
                 f"reset option 'episode' must be an Episode or a dict, got {type(episode).__name__}"
             )
+        if options.get("episode") is not None:
+            self.check_episode(episode, where="reset option 'episode'")
         self._state = self._start_episode(episode)
         self._update_forecast()
         return self._observe(), self._info({})
+
+    def check_episode(self, episode: Episode, where: str = "episode") -> None:
+        """Refuse an episode its scene cannot run (`dilong_env.episodes.check_episode`: bounds, free
+        space, time range, time limit, replaced agent), a ValueError naming ``where``."""
+        check_episode(episode, self._scene_assets(episode.scene), self.config, where)
 
     def _start_episode(self, episode: Episode) -> EpisodeState:
         cfg = self.config
@@ -291,6 +301,8 @@ class DiLongCrowdEnv(gym.Env):
         info = self._info(rewards)
         if s.done:
             info.update(s.stats.summary(success=reached, collision=s.collided, timeout=truncated))
+            # the key SB3's Monitor, EvalCallback and rl-zoo3 read for a success rate (final step only)
+            info["is_success"] = bool(reached)
             if s.crowd is not None:
                 info["perturbation"] = s.crowd.perturbation()
         self._lap("rewards_and_stats")

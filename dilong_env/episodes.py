@@ -5,13 +5,21 @@ pedestrian, with that pedestrian's start time, start position and final position
 the pedestrian is removed from the replay. The alternative ``random`` protocol draws start and
 goal in the walkable area. A manifest is a JSON file that `reset(options={"episode": ...})`
 replays exactly.
+
+Manifests carry a content checksum (``"sha256"``, `predictors.integrity.sign_json`) that
+`read_manifest` verifies, so a damaged or edited generated manifest fails loudly on load.
+Checksum policy: a manifest WITHOUT a checksum (one written by hand) is accepted, because every
+episode is checked against its scene whenever it is used (`check_episode`, called by
+``reset(options={"episode": ...})``; `validate_manifest` checks a whole manifest up front), so a
+hand-written episode cannot run silently wrong; one WITH a checksum is always verified.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+import numbers
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +28,7 @@ import numpy as np
 
 from predictors.atomic import atomic_write_json
 from predictors.data.scene import PEDESTRIAN
+from predictors.integrity import JSON_KEY, ChecksumError, sign_json, verify_json
 
 MANIFEST_VERSION = 1
 MANIFEST_FORMAT = "dilong-crowd/episodes"
@@ -39,9 +48,11 @@ class Episode:
     protocol: str = "replace"
 
     def __post_init__(self) -> None:
-        values = [self.start_time, *self.start, *self.goal, self.time_limit]
-        if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
-            raise ValueError(f"episode of {self.scene!r} has non-finite times or positions: {self}")
+        values = {"start_time": self.start_time, "start": self.start, "goal": self.goal,
+                  "time_limit": self.time_limit}  # fmt: skip
+        for key, value in values.items():
+            if not all(isinstance(v, int | float) and math.isfinite(v) for v in np.atleast_1d(value)):
+                raise ValueError(f"episode of {self.scene!r}: {key} must be finite, got {value}")
         if self.time_limit <= 0:
             raise ValueError(f"episode of {self.scene!r}: time_limit must be positive, got {self.time_limit}")
         if self.protocol not in ("replace", "random"):
@@ -53,27 +64,136 @@ class Episode:
         return d
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str = "episode") -> Episode:
+    def from_dict(cls, data: Any, where: str = "episode") -> Episode:
+        """An episode from its JSON object; a ValueError naming ``where`` for anything malformed."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where}: an episode must be a JSON object, got {_describe(data)}")
         known = {f for f in cls.__dataclass_fields__}
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(map(str, data)) - known)
         missing = sorted({"scene", "start_time", "start", "goal", "time_limit"} - set(data))
         if unknown or missing:
             raise ValueError(
                 f"{where}: unknown keys {unknown}, missing keys {missing}; expected {sorted(known)}"
             )
+        scene, protocol = data["scene"], data.get("protocol", "replace")
+        if not isinstance(scene, str) or not scene:
+            raise ValueError(f"{where}: 'scene' must be a non-empty scene id string, got {_describe(scene)}")
+        if not isinstance(protocol, str):
+            raise ValueError(f"{where}: 'protocol' must be 'replace' or 'random', got {_describe(protocol)}")
         try:
             return cls(
-                scene=str(data["scene"]),
-                start_time=float(data["start_time"]),
-                start=(float(data["start"][0]), float(data["start"][1])),
-                goal=(float(data["goal"][0]), float(data["goal"][1])),
-                time_limit=float(data["time_limit"]),
-                replaced_agent=None if data.get("replaced_agent") is None else int(data["replaced_agent"]),
-                seed=None if data.get("seed") is None else int(data["seed"]),
-                protocol=str(data.get("protocol", "replace")),
+                scene=scene,
+                start_time=_number(data["start_time"], "start_time"),
+                start=_point(data["start"], "start"),
+                goal=_point(data["goal"], "goal"),
+                time_limit=_number(data["time_limit"], "time_limit"),
+                replaced_agent=_integer(data.get("replaced_agent"), "replaced_agent"),
+                seed=_integer(data.get("seed"), "seed"),
+                protocol=protocol,
             )
         except (TypeError, IndexError, ValueError) as exc:
             raise ValueError(f"{where}: {exc}") from None
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 60 else text[:57] + '...'}"
+
+
+def _number(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{key!r} must be a number, got {_describe(value)}")
+    return float(value)
+
+
+def _point(value: Any, key: str) -> tuple[float, float]:
+    if isinstance(value, str | bytes | Mapping) or not isinstance(value, Iterable):
+        raise ValueError(f"{key!r} must be a list [x, y] of two numbers in metres, got {_describe(value)}")
+    items = list(value)
+    if len(items) != 2:
+        raise ValueError(f"{key!r} must be a list [x, y] of two numbers in metres, got {_describe(value)}")
+    return _number(items[0], key), _number(items[1], key)
+
+
+def _integer(value: Any, key: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        return int(value)
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    raise ValueError(f"{key!r} must be an integer or null, got {_describe(value)}")
+
+
+def check_episode(episode: Episode, assets: Any, config: Mapping[str, Any], where: str = "episode") -> None:
+    """Refuse an episode its scene cannot run: a ValueError naming ``where``, the key and the bounds.
+
+    ``assets`` is the scene's `dilong_env.scene_assets.SceneAssets`, ``config`` the env config.
+    The checks: ``start`` and ``goal`` inside the scene and in its free space (walkable, with room
+    for the robot: where the env draws its own episodes); ``start_time`` within the recording
+    ``[t_start, t_end)``; ``time_limit`` at most the config's ``episode.max_time`` (which also
+    bounds what an episode allocates); ``replaced_agent``, when given, an agent of the scene.
+    Without them a start far outside the scene runs for the whole limit and scores a timeout, and a
+    start time past the recording gives an empty scene scored as a success.
+    """
+    scene_id = episode.scene
+    head = f"{where} ({scene_id})"
+    width, height = assets.scene.extent_m
+    mpp = assets.scene.meters_per_pixel
+    for key, (x, y) in (("start", episode.start), ("goal", episode.goal)):
+        if not (0.0 <= x <= width and 0.0 <= y <= height):
+            raise ValueError(
+                f"{head}: {key} ({x:g}, {y:g}) m is outside the scene, which spans [0, {width:g}] x "
+                f"[0, {height:g}] m"
+            )
+        if not _is_free(assets.free_space, np.array([x, y]), mpp):
+            raise ValueError(
+                f"{head}: {key} ({x:g}, {y:g}) m is not in the scene's free space (walkable, clear of "
+                f"obstacles and the scene's edge by more than the robot's radius, "
+                f"{config['robot']['radius']:g} m)"
+            )
+    t_start, t_end = float(assets.replay.t_start), float(assets.replay.t_end)
+    if not (t_start - 1e-6 <= episode.start_time < t_end):
+        raise ValueError(
+            f"{head}: start_time {episode.start_time:g} s is outside the recording, which runs from "
+            f"{t_start:g} to {t_end:g} s"
+        )
+    max_time = float(config["episode"]["max_time"])
+    if episode.time_limit > max_time + 1e-9:
+        raise ValueError(
+            f"{head}: time_limit {episode.time_limit:g} s exceeds the config's episode.max_time "
+            f"({max_time:g} s); raise episode.max_time to run it"
+        )
+    if episode.replaced_agent is not None:
+        try:
+            assets.replay.index_of(episode.replaced_agent)
+        except KeyError:
+            raise ValueError(
+                f"{head}: replaced_agent {episode.replaced_agent} is not an agent of the scene "
+                f"({len(assets.replay.agent_ids)} recorded agents)"
+            ) from None
+
+
+def validate_manifest(
+    episodes: str | Path | Iterable[Episode], env: Any, where: str | Path | None = None
+) -> list[Episode]:
+    """Check every episode of a manifest (a path, or episodes read from one) against an env, up front.
+
+    ``env`` is a `DiLongCrowdEnv` (or a wrapper of one); each episode's scene is loaded. A
+    ValueError names the manifest (``where``, else its path, else "manifest") and the episode's
+    index: call it after building the env and before running any episode, so a bad manifest fails
+    before hours of evaluation, not midway. Returns the episodes.
+    """
+    if isinstance(episodes, str | Path):
+        where, episodes = where or episodes, read_manifest(episodes)
+    where = str(where or "manifest")
+    episodes = list(episodes)
+    base = getattr(env, "unwrapped", env)
+    for i, episode in enumerate(episodes):
+        if not isinstance(episode, Episode):
+            raise ValueError(f"{where}: episode {i} is a {type(episode).__name__}, not an Episode")
+        base.check_episode(episode, where=f"{where}: episode {i}")
+    return episodes
 
 
 def replace_episodes(
@@ -179,31 +299,59 @@ def sample_random_episode(
 
 
 def write_manifest(path: str | Path, episodes: list[Episode], meta: dict | None = None) -> Path:
-    """Write a versioned episode manifest atomically."""
+    """Write a versioned, checksummed episode manifest atomically."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder: give the manifest's file path, e.g. {path / 'episodes.json'}")
+    if not episodes:
+        raise ValueError(f"no episodes to write to {path}: a manifest holds at least one")
     doc = {
         "format": MANIFEST_FORMAT,
         "version": MANIFEST_VERSION,
         "meta": meta or {},
         "episodes": [e.to_dict() for e in episodes],
     }
-    return atomic_write_json(path, doc)
+    try:
+        return atomic_write_json(path, sign_json(doc))
+    except OSError as exc:
+        raise ValueError(f"cannot write episode manifest {path}: {exc.strerror or exc}") from None
 
 
 def read_manifest(path: str | Path) -> list[Episode]:
-    """Episodes of a manifest; clear errors for a wrong format, version or entry."""
+    """Episodes of a manifest; one-sentence errors naming the file (and the episode's index)."""
     path = Path(path)
-    if not path.is_file():
+    if path.is_dir():
+        raise ValueError(f"episode manifest {path} is a folder, not a manifest file")
+    if not path.exists():
         raise FileNotFoundError(f"episode manifest {path} does not exist")
     try:
-        doc = json.loads(path.read_text())
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"episode manifest {path} cannot be read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); a manifest is JSON in UTF-8"
+        ) from None
+    try:
+        doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+        raise ValueError(
+            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        ) from None
+    except RecursionError:
+        raise ValueError(f"{path}: not a DiLong-Crowd episode manifest (JSON nested too deeply)") from None
     if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT:
         raise ValueError(f"{path}: not a DiLong-Crowd episode manifest (expected format {MANIFEST_FORMAT!r})")
     if doc.get("version") != MANIFEST_VERSION:
         raise ValueError(
             f"{path}: manifest version {doc.get('version')!r}, this version reads {MANIFEST_VERSION}"
         )
+    try:
+        doc = verify_json(doc, path, required=False)  # policy: see the module docstring
+    except ChecksumError as exc:
+        raise ChecksumError(f"{exc} (or, if you edited it on purpose, delete its {JSON_KEY!r} key)") from None
     entries = doc.get("episodes")
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: 'episodes' must be a non-empty list")

@@ -38,11 +38,14 @@ def record_episode(
         raise ValueError(f"unknown policy {policy!r}; expected one of {SCRIPTED_POLICIES} or a policy object")
     if env.render_mode != "rgb_array":
         raise ValueError("record_episode needs an env made with render_mode='rgb_array'")
+    whole = isinstance(max_steps, int) and not isinstance(max_steps, bool)
+    if max_steps is not None and not (whole and max_steps >= 1):
+        raise ValueError(f"max_steps must be a whole number of steps, at least 1, got {max_steps!r}")
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed, options={"episode": episode} if episode is not None else None)
     if not isinstance(policy, str):
         policy.reset(env)
-    limit = max_steps or int(np.ceil(env.episode.time_limit / env.dt)) + 1
+    limit = max_steps if max_steps is not None else int(np.ceil(env.episode.time_limit / env.dt)) + 1
     frames_seen = 0
     first = env.render()
     info: dict = {}

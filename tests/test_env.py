@@ -276,8 +276,9 @@ def test_agents_appearing_on_the_robot_pass_through_it() -> None:
     i = int(later[0])
     pos, _ = replay.positions_at(np.array([i]), np.array([t_first[i]]))
     start = tuple(pos[0, 0])
+    # the goal only needs to be valid (in free space: reset refuses one inside a wall)
     episode = Episode(scene=env.episode.scene, start_time=float(t_first[i]) - 0.4, start=start,
-                      goal=(start[0] + 3.0, start[1]), time_limit=3.0)  # fmt: skip
+                      goal=env.episode.goal, time_limit=3.0)  # fmt: skip
     env.reset(options={"episode": episode})
     was_ghost = False
     for _ in range(5):

@@ -14,7 +14,9 @@ so a repeated one adds no information and would make the bootstrap intervals too
 with replacement, the first sdd-test manifest held 18 distinct episodes in 60).
 
 They are data, versioned with the manifest format; regenerate them after a change to episode
-sampling, and bump the file names if their contents change meaning.
+sampling, and bump the file names if their contents change meaning. Each carries a ``"sha256"``
+content checksum that `read_manifest` verifies (`write_manifest` signs it): regenerate them
+rather than editing them by hand.
 """
 
 from __future__ import annotations
