@@ -19,9 +19,6 @@ from predictors.data.windows import Windows
 from predictors.metrics import displacement_errors
 from predictors.protocol import Predictor
 
-#: Train-config fields a resumed sweep point may differ in (where it runs and for how long).
-_RESUMABLE_DIFFERENCES = ("out", "threads", "epochs")
-
 
 @dataclass
 class SweepBudget:
@@ -74,7 +71,8 @@ def train_point(
         **explicit,
     )
     config = resolve_config(config, explicit)
-    resume = (out / "last.pt").is_file()
+    # a point killed in its first epoch holds config.json only: resuming restarts it from epoch 1
+    resume = (out / "last.pt").is_file() or (out / "config.json").is_file()
     if resume:
         _check_same_setup(out, config.to_dict())
     train_dilong(config, resume=resume, progress=False)
@@ -85,10 +83,12 @@ def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
     """Refuse to resume (or reuse) a sweep point trained with another setup than ``wanted``."""
     import json
 
+    from predictors.dilong.training import RESUMABLE_DIFFERENCES
+
     saved = json.loads((out / "config.json").read_text())["train_config"]
     wanted = json.loads(json.dumps(wanted))  # tuples -> lists, as the saved JSON has them
     differ = sorted(k for k in set(saved) | set(wanted)
-                    if k not in _RESUMABLE_DIFFERENCES and saved.get(k) != wanted.get(k))  # fmt: skip
+                    if k not in RESUMABLE_DIFFERENCES and saved.get(k) != wanted.get(k))  # fmt: skip
     if differ:
         raise ValueError(
             f"{out} holds a run trained with other {differ} (saved {[saved.get(k) for k in differ]}, "

@@ -113,8 +113,12 @@ def cmd_predict_train(args: argparse.Namespace) -> int:
         **explicit,
     )
     config = resolve_config(config, explicit)
-    out = train_dilong(config, resume=args.resume, progress=not args.quiet)
-    print(f"checkpoints and metrics in {out} (best: {out / 'best.pt'})")
+    out = train_dilong(config, resume=args.resume, progress=not args.quiet, overwrite=args.overwrite)
+    best = out / "best.pt"
+    if best.is_file():
+        print(f"checkpoints and metrics in {out} (best: {best})")
+    else:
+        print(f"checkpoints and metrics in {out} (no best.pt: no epoch had a finite validation FDE)")
     return 0
 
 
@@ -221,8 +225,15 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--lr", type=float, default=None, help="default: the preset's")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt exactly")
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from OUT/last.pt exactly (with the run's settings)"
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in OUT (default: refuse a non-empty OUT)",
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument(
         "--model-overrides", default=None, help="DiLongConfig fields as JSON, e.g. '{\"n_layers\": 1}'"

@@ -59,7 +59,7 @@ def test_resume_refuses_another_model(tmp_path: Path, data_root: Path, cache_dir
     train_dilong(_config(tmp_path / "c", data_root, epochs=1), progress=False)
     other = _config(tmp_path / "c", data_root, epochs=2)
     other.model = {**TINY_MODEL, "d_model": 32}
-    with pytest.raises(ValueError, match="another model config"):
+    with pytest.raises(ValueError, match=r"trained with model .* resume it with its own settings"):
         train_dilong(other, resume=True, progress=False)
 
 

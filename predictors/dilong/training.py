@@ -8,17 +8,31 @@ beside it; the best checkpoint by validation FDE kept. Every random draw of an e
 generators seeded by (seed, epoch), so ``--resume`` continues exactly where an interrupted run
 would have been. Under ``torchrun --nproc_per_node N`` the same loop runs with DDP (gloo on CPU,
 nccl on GPU), each rank on its share of the batches; rank 0 validates and writes.
+
+One commit per epoch: ``best.pt`` (if the epoch improved), then ``last.pt`` (the truth: it holds
+every epoch's metrics row), then ``metrics.csv`` rewritten from those rows. A kill anywhere leaves
+a run that ``--resume`` continues to the same weights and CSV as an uninterrupted one. A run folder
+that holds files is never trained into again without ``--resume`` (or ``--overwrite``), and
+``--resume`` refuses settings other than the run's (see `RESUMABLE_DIFFERENCES`).
+
+Checkpoint format (version 2): a ``torch.save`` zip whose payload carries ``checksums`` (the
+`~predictors.integrity.digest_arrays` of the weights and of the optimiser state) and whose zip
+comment is ``dilong-sha256:<sha256 of every byte before it>``, so a changed byte anywhere in the
+file is a `ChecksumError` on load, never a loaded model. `rewrite_checkpoint` converts version 1.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import json
 import logging
 import math
 import os
+import shutil
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,12 +49,19 @@ from predictors.data.windows import WindowConfig, Windows
 from predictors.dilong.crops import CropSpec, SceneMaps, to_meters
 from predictors.dilong.dataset import WindowDataset
 from predictors.dilong.model import DiLongConfig, DiLongNet
+from predictors.integrity import ChecksumError, digest_arrays, json_digest
 from predictors.metrics import displacement_errors
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "dilong-crowd/dilong-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: content checksums (payload and file); 1 had none
+
+#: Train-config fields a resumed run may differ in: where it runs, and for how long.
+RESUMABLE_DIFFERENCES = ("out", "epochs", "threads", "device", "data_root")
+
+#: What a run writes into its folder (``--overwrite`` removes these, and only these).
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.json", "tensorboard")
 
 
 @dataclass
@@ -136,7 +157,63 @@ def resolve_config(config: DiLongTrainConfig, overrides: dict[str, Any] | None =
             values[key] = value
     values["crop"] = {**preset["crop"][config.setting], **config.crop}
     values["model"] = {**preset["model"], **config.model}
-    return DiLongTrainConfig(**values)
+    resolved = DiLongTrainConfig(**values)
+    check_config(resolved)
+    return resolved
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def check_config(config: DiLongTrainConfig) -> None:
+    """A ValueError naming the first option out of its range (as field and command-line flag)."""
+    at_least_one = {
+        "epochs": "--epochs",
+        "batch_size": "--batch-size",
+        "val_samples": None,
+        "val_max_windows": "--val-max-windows",
+    }
+    optional_at_least_one = {"max_train_windows": "--max-train-windows", "threads": "--threads"}
+
+    def name(field_name: str, flag: str | None) -> str:
+        return f"{field_name} ({flag})" if flag else field_name
+
+    for key, flag in at_least_one.items():
+        value = getattr(config, key)
+        if not _is_int(value) or value < 1:
+            raise ValueError(f"{name(key, flag)} must be a whole number of at least 1, got {value!r}")
+    for key, flag in optional_at_least_one.items():
+        value = getattr(config, key)
+        if value is not None and (not _is_int(value) or value < 1):
+            raise ValueError(
+                f"{name(key, flag)} must be a whole number of at least 1 (or unset for all), got {value!r}"
+            )
+    if not _is_int(config.seed) or config.seed < 0:
+        raise ValueError(f"seed (--seed) must be a whole number of at least 0, got {config.seed!r}")
+    if not isinstance(config.lr, (int, float)) or not math.isfinite(config.lr) or config.lr <= 0:
+        raise ValueError(f"lr (--lr) must be a finite number above 0, got {config.lr!r}")
+    wd = config.weight_decay
+    if not isinstance(wd, (int, float)) or not math.isfinite(wd) or wd < 0:
+        raise ValueError(f"weight_decay must be a finite number of at least 0, got {wd!r}")
+    _check_device(config.device)
+
+
+def _check_device(device: str) -> None:
+    kind, _, index = str(device).partition(":")
+    if kind == "cpu" and not index:
+        return
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise ValueError(f"device (--device) must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device (--device) {device!r} needs a CUDA GPU and torch sees none; use --device cpu"
+        )
+    if index and int(index) >= torch.cuda.device_count():
+        raise ValueError(
+            f"device (--device) {device!r}: torch sees {torch.cuda.device_count()} CUDA devices "
+            f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})"
+        )
 
 
 def model_config(config: DiLongTrainConfig, obs_len: int, pred_len: int) -> DiLongConfig:
@@ -185,32 +262,145 @@ def _init_distributed(device: str) -> tuple[int, int]:
 
 
 # --------------------------------------------------------------------------- checkpoints
+_FILE_TAG = b"dilong-sha256:"
+_FILE_TRAILER = len(_FILE_TAG) + 64  # the zip comment: the tag and a hex sha256
+
+
+def _optimizer_digest(state: dict[str, Any]) -> str:
+    """The digest of an optimiser state dict: its tensors by name, and its param groups."""
+    arrays = {f"state/{pid}/{key}": value for pid, per in state.get("state", {}).items()
+              for key, value in per.items()}  # fmt: skip
+    return json_digest({"state": digest_arrays(arrays), "param_groups": state.get("param_groups", [])})
+
+
+def _checksums(payload: dict[str, Any]) -> dict[str, str]:
+    return {"model": digest_arrays(payload["model"]), "optimizer": _optimizer_digest(payload["optimizer"])}
+
+
+def _sign_zip(data: bytes) -> bytes:
+    """``torch.save``'s zip with the sha256 of all its bytes as the zip comment (still a valid zip)."""
+    if data[-22:-18] != b"PK\x05\x06" or data[-2:] != b"\x00\x00":
+        raise RuntimeError("torch.save wrote a zip without a bare end record; cannot add the file checksum")
+    head = data[:-2] + struct.pack("<H", _FILE_TRAILER)
+    return head + _FILE_TAG + hashlib.sha256(head).hexdigest().encode("ascii")
+
+
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """torch.save to a temp file, then rename (never a half-written checkpoint)."""
+    """torch.save with content checksums to a temp file, then rename (never a half-written checkpoint)."""
+    payload = {**payload, "checksums": _checksums(payload)}
     buf = io.BytesIO()
     torch.save(payload, buf)
+    data = _sign_zip(buf.getvalue())
     with atomic_path(path, suffix=".pt") as tmp:
-        tmp.write_bytes(buf.getvalue())
+        tmp.write_bytes(data)
 
 
-def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, Any]:
-    """A checkpoint written by `train`, with a clear error for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+_REWRITE_HINT = (
+    'convert it once with `python -c "from predictors.dilong.training import rewrite_checkpoint; '
+    "rewrite_checkpoint('{path}')\"` (only for a file you trust), or train it again"
+)
+
+
+def _read_payload(path: Path, map_location: str, trusted: bool = False) -> tuple[dict[str, Any], bool]:
+    """The payload and whether the file's own checksum matched (a `ChecksumError` if it does not)."""
+    data = path.read_bytes()
+    body, tail = data[:-_FILE_TRAILER], data[-_FILE_TRAILER:]
+    signed = tail.startswith(_FILE_TAG)
+    if signed:
+        expected = tail[len(_FILE_TAG) :].decode("ascii", errors="replace")
+        found = hashlib.sha256(body).hexdigest()
+        if expected != found:
+            raise ChecksumError(
+                f"{path} is damaged: its bytes do not match the checksum it was saved with (stored "
+                f"{expected[:12]}..., file {found[:12]}...); copy it again or train it again"
+            )
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
+        # an unsigned file is foreign, old or damaged: unpickle only plain types from it
+        payload = torch.load(
+            io.BytesIO(data), map_location=map_location, weights_only=not (signed or trusted)
+        )
     except Exception as exc:  # torch raises many types for a damaged or foreign file
         raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{path} is not a Di-Long checkpoint of this project (expected format {CHECKPOINT_FORMAT!r})"
         )
-    if payload.get("version") != CHECKPOINT_VERSION:
+    return payload, signed
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, Any]:
+    """A checkpoint written by `train_dilong`, checked byte for byte; a clear ValueError otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    payload, signed = _read_payload(path, map_location)
+    version = payload.get("version")
+    if version != CHECKPOINT_VERSION:
+        if isinstance(version, int) and version < CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{path} is a version-{version} checkpoint without content checksums and this code reads "
+                f"version {CHECKPOINT_VERSION}: " + _REWRITE_HINT.format(path=path)
+            )
         raise ValueError(
-            f"{path}: checkpoint version {payload.get('version')}, this code reads {CHECKPOINT_VERSION}"
+            f"{path}: checkpoint version {version}, this code reads {CHECKPOINT_VERSION}; update the code"
+        )
+    if not signed:
+        raise ChecksumError(
+            f"{path} is damaged: the checksum at its end is missing or garbled (was it cut or edited?); "
+            "copy it again or train it again"
+        )
+    stored = payload.get("checksums")
+    if not isinstance(stored, dict) or stored != _checksums(payload):
+        raise ChecksumError(
+            f"{path} is damaged: its weights or optimiser state do not match their checksums; copy it "
+            "again or train it again"
         )
     return payload
+
+
+def rewrite_checkpoint(path: str | Path) -> Path:
+    """Convert a version-1 checkpoint to the current format in place, weights and metadata unchanged.
+
+    Version 1 had no checksums, so nothing can prove the old file intact: convert only files you
+    trust. Its metrics history is taken from the ``metrics.csv`` beside it (rows up to its epoch;
+    the checkpoint's own row wins), or is its own row alone. A current-version file is only checked.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    payload, _ = _read_payload(path, "cpu", trusted=True)
+    if payload.get("version") == CHECKPOINT_VERSION:
+        load_checkpoint(path)
+        return path
+    if payload.get("version") != 1:
+        raise ValueError(f"{path}: checkpoint version {payload.get('version')}, expected 1 to convert")
+    weights = digest_arrays(payload["model"])
+    payload.pop("checksums", None)
+    payload["version"] = CHECKPOINT_VERSION
+    payload.setdefault("history", _history_from_csv(path.parent / "metrics.csv", payload))
+    save_checkpoint(path, payload)
+    if digest_arrays(load_checkpoint(path)["model"]) != weights:  # pragma: no cover - a save bug
+        raise RuntimeError(f"{path}: the rewritten weights differ from the original's")
+    return path
+
+
+def _history_from_csv(csv_path: Path, payload: dict[str, Any]) -> list[dict[str, Any]]:
+    """An old run's metrics rows up to the checkpoint's epoch, from its CSV; its own row from the payload."""
+    last = int(payload["epoch"]) + 1
+    by_epoch: dict[int, dict[str, Any]] = {}
+    if csv_path.is_file():
+        with open(csv_path, newline="") as fh:
+            for raw in csv.DictReader(fh):
+                try:
+                    row = {
+                        k: int(v) if k == "epoch" else float(v) for k, v in raw.items() if v not in ("", None)
+                    }
+                except ValueError:
+                    continue
+                if 1 <= row.get("epoch", 0) <= last:
+                    by_epoch[int(row["epoch"])] = row
+    by_epoch[last] = dict(payload["metrics"])
+    return [by_epoch[e] for e in sorted(by_epoch)]
 
 
 def build_model(payload: dict[str, Any]) -> tuple[DiLongNet, CropSpec, dict]:
@@ -282,18 +472,39 @@ def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 1]).permutation(n)
 
 
-def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool = True) -> Path:
-    """Run (or resume) training; returns the output folder. See the module docstring."""
+def train_dilong(
+    config: DiLongTrainConfig, resume: bool = False, progress: bool = True, overwrite: bool = False
+) -> Path:
+    """Run (or resume) training; returns the output folder. See the module docstring.
+
+    A folder that holds files is refused unless ``resume`` (continue the run there, with its
+    settings) or ``overwrite`` (remove that run's files first).
+    """
+    check_config(config)
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in --out and --overwrite replaces it: pass only one")
+    out = Path(config.out)
+    last = out / "last.pt"
+    # every rank decides from the folder as it is before any rank writes (rank 0 writes only
+    # after the process group has formed, which waits for all of them)
+    previous = _previous_run(out, config, resume, overwrite)
     rank, world = _init_distributed(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
-    out = Path(config.out)
+    if rank == 0 and (overwrite or (resume and previous is None)):
+        # --overwrite: the earlier run goes; --resume without last.pt: no epoch was committed
+        _remove_run_files(out, keep=("config.json",) if resume else ())
     out.mkdir(parents=True, exist_ok=True)
     root = DataRoot.resolve(config.data_root)  # once: the splits and the maps read the same root
     train_w = _load_split(config, "train", root)
     val_w = _load_split(config, "val", root)
     if config.max_train_windows is not None:
         train_w = train_w.select(np.arange(min(len(train_w), config.max_train_windows)))
+    if len(train_w) == 0 or len(val_w) == 0:
+        raise ValueError(
+            f"{config.dataset} {config.setting}-term has {len(train_w)} training and {len(val_w)} validation "
+            "windows; training needs at least one of each"
+        )
     spec = crop_spec(config)
     mcfg = model_config(config, train_w.obs_len, train_w.pred_len)
     maps = _scene_maps(config, root)
@@ -301,25 +512,6 @@ def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool
     val_ds = WindowDataset(val_w, maps, spec, augment=False, seed=config.seed)
     val_idx = np.random.default_rng([config.seed, 2]).permutation(len(val_w))[: config.val_max_windows]
     val_idx.sort()
-
-    torch.manual_seed(config.seed)
-    net = DiLongNet(mcfg).to(config.device)
-    optim = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    start_epoch, best_fde = 0, math.inf
-    last = out / "last.pt"
-    if resume:
-        if not last.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {last}")
-        payload = load_checkpoint(last, config.device)
-        if payload["model_config"] != dataclasses.asdict(mcfg):
-            raise ValueError(f"--resume: {last} was trained with another model config; use a new --out")
-        net.load_state_dict(payload["model"])
-        optim.load_state_dict(payload["optimizer"])
-        start_epoch, best_fde = payload["epoch"] + 1, payload["best_val_fde_m"]
-    model: torch.nn.Module = _Loss(net)
-    if world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(model)
-
     meta = {
         "train_config": config.to_dict(),
         "model_config": dataclasses.asdict(mcfg),
@@ -329,11 +521,39 @@ def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool
         "val_scenes": sorted(val_w.counts_by_scene()),
         "fps": train_w.fps,
     }
+
+    torch.manual_seed(config.seed)
+    net = DiLongNet(mcfg).to(config.device)
+    optim = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    start_epoch, best_fde = 0, math.inf
+    history: list[dict[str, Any]] = []
+    if previous is not None:
+        for key in ("model_config", "crop", "train_windows", "val_windows", "val_scenes", "fps"):
+            if _plain(previous[key]) != _plain(meta[key]):
+                raise ValueError(
+                    f"--resume: {last} was trained with another {key} ({_plain(previous[key])}, now "
+                    f"{_plain(meta[key])}): the code or the data changed; train into another --out"
+                )
+        net.load_state_dict(previous["model"])
+        optim.load_state_dict(previous["optimizer"])
+        start_epoch, best_fde = previous["epoch"] + 1, previous["best_val_fde_m"]
+        history = [dict(row) for row in previous["history"]]
+    model: torch.nn.Module = _Loss(net)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model)
+
+    metrics_path = out / "metrics.csv"
     if rank == 0:
         atomic_write_json(out / "config.json", meta)
-    metrics_path = out / "metrics.csv"
+        if history:
+            _write_csv(metrics_path, history)  # the checkpoint is the truth: a stale CSV is rebuilt
     writer_tb = _tensorboard(out) if rank == 0 else None
+    show = progress and rank == 0
+    epochs_bar = tqdm(
+        total=config.epochs, initial=start_epoch, desc="training", unit="epoch", disable=not show
+    )
     for epoch in range(start_epoch, config.epochs):
+        epoch_t0 = time.perf_counter()
         torch.manual_seed(config.seed * 100_003 + epoch)
         train_ds.set_epoch(epoch)
         order = _epoch_order(len(train_w), config.seed, epoch)
@@ -343,10 +563,7 @@ def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool
         sums: dict[str, float] = {}
         t0 = time.perf_counter()
         bar = tqdm(
-            batches,
-            desc=f"epoch {epoch + 1}/{config.epochs}",
-            disable=not progress or rank != 0,
-            unit="batch",
+            batches, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not show, unit="batch", leave=False
         )
         for idx in bar:
             batch = train_ds.batch(idx)
@@ -370,11 +587,7 @@ def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool
         improved = row["val_fde_m"] < best_fde
         best_fde = min(best_fde, row["val_fde_m"])
         row["best_val_fde_m"] = best_fde
-        _append_csv(metrics_path, row)
-        if writer_tb is not None:
-            for k, v in row.items():
-                if k != "epoch":
-                    writer_tb.add_scalar(k, v, epoch + 1)
+        history.append(row)
         payload = {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
@@ -383,15 +596,103 @@ def train_dilong(config: DiLongTrainConfig, resume: bool = False, progress: bool
             "optimizer": optim.state_dict(),
             "best_val_fde_m": best_fde,
             "metrics": row,
+            "history": history,
             **meta,
         }
-        save_checkpoint(last, payload)
+        # the commit: best.pt first (a kill after it redoes this epoch and writes it again), then
+        # last.pt, then the CSV from last.pt's rows
         if improved:
             save_checkpoint(out / "best.pt", {**payload, "optimizer": {}})
+        save_checkpoint(last, payload)
+        _write_csv(metrics_path, history)
+        if writer_tb is not None:
+            for k, v in row.items():
+                if k != "epoch":
+                    writer_tb.add_scalar(k, v, epoch + 1)
         log.info("epoch %d: %s", epoch + 1, json.dumps(row))
+        epochs_bar.set_postfix(
+            {
+                "epoch_time": f"{time.perf_counter() - epoch_t0:.1f}s",
+                "val_fde_m": f"{row['val_fde_m']:.3f}",
+                "best_fde_m": f"{best_fde:.3f}",
+            }
+        )
+        epochs_bar.update(1)
+    epochs_bar.close()
     if world > 1:
         torch.distributed.barrier()
     return out
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as JSON has it (tuples as lists), for comparing a saved config with a new one."""
+    return json.loads(json.dumps(value))
+
+
+def _previous_run(
+    out: Path, config: DiLongTrainConfig, resume: bool, overwrite: bool
+) -> dict[str, Any] | None:
+    """The run in ``out`` to continue (its last checkpoint), after the checks on what ``out`` holds.
+
+    None for a new run, or for ``resume`` of a run killed before its first epoch was committed.
+    """
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if not resume:
+        if entries and not overwrite:
+            shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+            raise ValueError(
+                f"{out} is not empty (it holds {shown}): pass --resume to continue the run there, "
+                "--overwrite to replace it, or another --out"
+            )
+        return None
+    last = out / "last.pt"
+    if last.is_file():
+        payload: dict[str, Any] | None = load_checkpoint(last)
+        saved = payload["train_config"]
+    elif (out / "config.json").is_file():
+        payload = None  # killed during its first epoch: nothing committed, it starts again
+        try:
+            saved = json.loads((out / "config.json").read_text(encoding="utf-8"))["train_config"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"--resume: {out / 'config.json'} is not a run's config ({exc})") from None
+    else:
+        raise FileNotFoundError(f"--resume: no checkpoint at {last} and no run started in {out}")
+    now, saved = _plain(config.to_dict()), _plain(saved)
+    differ = [k for k in sorted(set(saved) | set(now))
+              if k not in RESUMABLE_DIFFERENCES and saved.get(k) != now.get(k)]  # fmt: skip
+    if differ:
+        details = ", ".join(f"{k} {saved.get(k)!r} (asked {now.get(k)!r})" for k in differ)
+        raise ValueError(
+            f"--resume: the run in {out} was trained with {details}; resume it with its own settings "
+            f"(only {', '.join(RESUMABLE_DIFFERENCES)} may change) or train into another --out"
+        )
+    if payload is not None and payload["epoch"] + 1 > config.epochs:
+        raise ValueError(
+            f"--resume: {last} has trained {payload['epoch'] + 1} epochs, more than --epochs "
+            f"{config.epochs}; pass --epochs {payload['epoch'] + 1} or more"
+        )
+    if payload is not None and not isinstance(payload.get("history"), list):
+        raise ValueError(f"--resume: {last} has no metrics history; " + _REWRITE_HINT.format(path=last))
+    return payload
+
+
+def _remove_run_files(out: Path, keep: tuple[str, ...] = ()) -> None:
+    """Remove what a run writes into ``out`` (`RUN_FILES` and leftover temp files), nothing else."""
+    if not out.is_dir():
+        return
+    for name in RUN_FILES:
+        path = out / name
+        if name in keep:
+            continue
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+    for name in RUN_FILES:
+        for tmp in out.glob(f".{name}.*.tmp*"):
+            tmp.unlink(missing_ok=True)
 
 
 class _Loss(torch.nn.Module):
@@ -405,13 +706,8 @@ class _Loss(torch.nn.Module):
         return self.net.loss(batch)
 
 
-def _append_csv(path: Path, row: dict[str, Any]) -> None:
-    """Rewrite the metrics CSV with one more row (atomic: the old file stays whole on a crash)."""
-    rows = []
-    if path.is_file():
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    rows.append({k: v for k, v in row.items()})
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write the metrics CSV from the checkpoint's rows (atomic: the old file stays whole on a crash)."""
     keys = list(dict.fromkeys(k for r in rows for k in r))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)
