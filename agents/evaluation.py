@@ -2,7 +2,7 @@
 
 `run_episodes` gives one JSON-ready record per episode (the env's end-of-episode summary plus
 steps, return and, in reactive mode, the perturbation of the crowd); `aggregate` turns records
-into rates and means, each with a seeded 95% percentile-bootstrap interval over episodes;
+into rates (Wilson intervals) and means (seeded BCa bootstrap intervals over episodes);
 `write_episode_results` stores both atomically. `resolve_manifest` and `eval_env_config` are how
 ``dilong agent eval`` (and the navigation benchmark) find a manifest and build the env for it.
 """
@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from dilong_env.episodes import Episode
+from agents.intervals import mean_interval, wilson_interval
+from dilong_env.episodes import Episode, validate_manifest
 from predictors.atomic import atomic_write_json, atomic_write_text
 
 #: End-of-episode keys of the env's step info that every record carries.
@@ -115,6 +116,9 @@ def run_episodes(
     of the final step info, ``steps``, ``return`` (sum of rewards) and, in reactive mode,
     ``perturbation``.
     """
+    # every episode checked against its scene before the first runs: a bad manifest fails now,
+    # naming the episode, not midway through an evaluation
+    validate_manifest(episodes, env)
     records = []
     name = getattr(policy, "name", type(policy).__name__)
     for i, episode in enumerate(tqdm(episodes, desc=f"episodes ({name})", disable=not progress, unit="ep")):
@@ -137,48 +141,42 @@ def run_episodes(
     return records
 
 
-def bootstrap_ci(
-    values: Sequence[float], n_boot: int = 2000, seed: int = 0, level: float = 0.95
-) -> list[float] | None:
-    """Percentile-bootstrap interval [lo, hi] of the mean of ``values``; None for no values."""
-    x = np.asarray(values, dtype=np.float64)
-    if x.size == 0:
-        return None
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(x.size, size=(n_boot, x.size))].mean(axis=1)
-    alpha = 100.0 * (1.0 - level) / 2.0
-    lo, hi = np.percentile(means, [alpha, 100.0 - alpha])
-    # the percentile bootstrap can miss the sample mean by rounding alone; keep lo <= mean <= hi
-    mean = float(x.mean())
-    return [min(float(lo), mean), max(float(hi), mean)]
+def _rate(flags: list[bool], level: float) -> tuple[float | None, list[float] | None]:
+    if not flags:
+        return None, None
+    return float(np.mean(flags)), wilson_interval(int(sum(flags)), len(flags), level)
 
 
-def _stat(values: list[float], n_boot: int, seed: int) -> tuple[float | None, list[float] | None]:
+def _mean(
+    values: list[float], n_boot: int, seed: int, level: float
+) -> tuple[float | None, list[float] | None]:
     if not values:
         return None, None
-    return float(np.mean(values)), bootstrap_ci(values, n_boot, seed)
+    return float(np.mean(values)), mean_interval(values, level, seed, n_boot)
 
 
-def aggregate(records: Sequence[dict[str, Any]], n_boot: int = 2000, seed: int = 0) -> dict[str, Any]:
-    """Rates and means over episodes, each with ``<key>_ci`` = [lo, hi] (95% percentile bootstrap).
+def aggregate(
+    records: Sequence[dict[str, Any]], n_boot: int = 2000, seed: int = 0, level: float = 0.95
+) -> dict[str, Any]:
+    """Rates and means over episodes, each with ``<key>_ci`` = [lo, hi] (95 %; `agents.intervals`).
 
     Rates (``success_rate``, ``collision_rate``, ``timeout_rate``) are over all episodes;
     ``time_to_goal`` and ``path_length`` are means over successful episodes; ``min_distance``,
     ``intimate_share``, ``personal_share`` and ``jerk`` over the episodes where they are defined.
-    Each interval resamples the episodes that enter its statistic, with a generator seeded by
-    ``seed`` (same records, same seed, same intervals). A statistic without episodes is None, as
+    Rates get Wilson score intervals; means a BCa bootstrap over the episodes that enter them,
+    seeded by ``seed`` (same records, same seed, same intervals). A statistic without episodes is None, as
     is its interval. Reactive records add ``perturbation``: the mean of each perturbation measure.
     """
     out: dict[str, Any] = {"n_episodes": len(records)}
     for key, field in _RATES.items():
-        out[key], out[f"{key}_ci"] = _stat([float(bool(r[field])) for r in records], n_boot, seed)
+        out[key], out[f"{key}_ci"] = _rate([bool(r[field]) for r in records], level)
     successes = [r for r in records if r.get("success")]
     for key, field in _MEANS_OVER_SUCCESSES.items():
         values = [float(r[field]) for r in successes if r.get(field) is not None]
-        out[key], out[f"{key}_ci"] = _stat(values, n_boot, seed)
+        out[key], out[f"{key}_ci"] = _mean(values, n_boot, seed, level)
     for key in _MEANS:
         values = [float(r[key]) for r in records if r.get(key) is not None]
-        out[key], out[f"{key}_ci"] = _stat(values, n_boot, seed)
+        out[key], out[f"{key}_ci"] = _mean(values, n_boot, seed, level)
     perturbed = [r["perturbation"] for r in records if r.get("perturbation")]
     if perturbed:
         keys = sorted({k for p in perturbed for k in p})

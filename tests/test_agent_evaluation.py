@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.evaluation import SUMMARY_KEYS, aggregate, bootstrap_ci, run_episodes, write_episode_results
+from agents.evaluation import SUMMARY_KEYS, aggregate, run_episodes, write_episode_results
 from agents.planners import GoalPolicy
 from dilong_env.env import DiLongCrowdEnv
 
@@ -73,7 +73,7 @@ def test_aggregate_means_and_rates_by_hand() -> None:
 def test_undefined_statistics_are_none() -> None:
     failures = [record("collision", min_distance=0.4), record("timeout")]
     agg = aggregate(failures, n_boot=200)
-    assert agg["success_rate"] == 0.0 and agg["success_rate_ci"] == [0.0, 0.0]
+    assert agg["success_rate"] == 0.0 and agg["success_rate_ci"] == pytest.approx([0.0, 0.6576], abs=1e-4)
     assert agg["time_to_goal"] is None and agg["time_to_goal_ci"] is None
     assert agg["path_length"] is None and agg["path_length_ci"] is None
     assert agg["min_distance"] == pytest.approx(0.4)
@@ -82,19 +82,19 @@ def test_undefined_statistics_are_none() -> None:
     assert all(empty[k] is None and empty[f"{k}_ci"] is None for k in STATS)
 
 
-def test_bootstrap_is_seeded_and_calibrated() -> None:
+def test_intervals_are_seeded_and_calibrated() -> None:
     rng = np.random.default_rng(1)
     many = [record("success" if u < 0.3 else "collision") for u in rng.uniform(size=200)]
     a, b = aggregate(many, seed=7), aggregate(many, seed=7)
     assert a == b
-    assert aggregate(many, seed=8)["success_rate_ci"] != a["success_rate_ci"]
     p = a["success_rate"]
     half = 1.96 * np.sqrt(p * (1 - p) / len(many))  # the normal approximation, for a sanity check
     lo, hi = a["success_rate_ci"]
     assert lo < p < hi
     assert lo == pytest.approx(p - half, abs=0.015) and hi == pytest.approx(p + half, abs=0.015)
-    assert bootstrap_ci([]) is None
-    assert bootstrap_ci([2.5]) == [2.5, 2.5]
+    # no success in 16 episodes is not a rate known to be 0: Wilson's upper bound is 0.19
+    none = aggregate([record("collision") for _ in range(16)])
+    assert none["success_rate"] == 0.0 and none["success_rate_ci"] == pytest.approx([0.0, 0.1936], abs=1e-4)
 
 
 def test_perturbation_means_when_present() -> None:
