@@ -1,7 +1,7 @@
 """The envs of a training run: env configs, the evaluation manifest, wrappers and the vec env.
 
 `make_env_config` turns a `TrainConfig` and scene ids into a full env config; `build_vec_env`
-stacks copies of `DiLongCrowd-v0` (``SubprocVecEnv`` for n_envs > 1, else ``DummyVecEnv``; both
+stacks copies of `DiLongCrowd-v0` (in this process, or several a worker process: `agents.vec_env`;
 under ``VecMonitor``), optionally replaying a fixed episode manifest in order (`ManifestEpisodes`)
 or wrapping a residual planner (`agents.residual.ResidualAction`).
 """
@@ -15,10 +15,12 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper, VecMonitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor
 
+from agents.curriculum import GoalCurriculum
 from agents.residual import ResidualAction
 from agents.train_config import FORECASTS, TrainConfig
+from agents.vec_env import BatchedSubprocVecEnv
 from dilong_env import ENV_ID
 from dilong_env.config import DEFAULT_CONFIG, merge_config, validate_config
 from dilong_env.episodes import Episode, read_manifest
@@ -89,47 +91,51 @@ class ManifestEpisodes(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-class VecSuccessInfo(VecEnvWrapper):
-    """Copies the env's final ``success`` into ``is_success``, which SB3 logs as the success rate."""
-
-    def reset(self) -> Any:
-        return self.venv.reset()
-
-    def step_wait(self) -> Any:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        for info in infos:
-            if "success" in info:
-                info["is_success"] = bool(info["success"])
-        return obs, rewards, dones, infos
-
-
 def build_vec_env(
     env_config: dict[str, Any],
     n_envs: int = 1,
     start_method: str = "forkserver",
+    workers: int = 1,
     episodes: list[Episode] | None = None,
     residual: str | None = None,
     residual_scale: float = 1.0,
+    curriculum: tuple[float, int] | None = None,
 ) -> VecEnv:
-    """``VecMonitor`` over ``n_envs`` copies of the env (subprocesses when n_envs > 1).
+    """``VecMonitor`` over ``n_envs`` copies of the env, stepped in ``workers`` processes.
+
+    ``workers == 1`` keeps every env in this process (``DummyVecEnv``); more spread them over
+    that many subprocesses, several envs each (`agents.vec_env.BatchedSubprocVecEnv`).
 
     ``episodes`` replays a manifest in order (`ManifestEpisodes`); ``residual`` names the planner
-    whose action the policy's action corrects (`agents.residual.ResidualAction`).
+    whose action the policy's action corrects (`agents.residual.ResidualAction`); ``curriculum``
+    = (start seconds, steps) cuts sampled goals short at first (`agents.curriculum.GoalCurriculum`).
     """
-    if episodes is None and residual is None:
+    if episodes is None and residual is None and curriculum is None:
         # gym.make by reference keeps the worker's pickle small and free of this module
         fns = [functools.partial(gym.make, ENV_NAME, config=env_config) for _ in range(n_envs)]
     else:
-        make = functools.partial(_wrapped_env, env_config, episodes, residual, residual_scale)
+        make = functools.partial(
+            _wrapped_env, env_config, episodes, residual, residual_scale, curriculum, n_envs
+        )
         fns = [make] * n_envs
-    venv = SubprocVecEnv(fns, start_method=start_method) if n_envs > 1 else DummyVecEnv(fns)
-    return VecMonitor(VecSuccessInfo(venv))
+    if workers > 1:
+        venv: VecEnv = BatchedSubprocVecEnv(fns, min(workers, n_envs), start_method=start_method)
+    else:
+        venv = DummyVecEnv(fns)
+    return VecMonitor(venv)
 
 
 def _wrapped_env(
-    env_config: dict[str, Any], episodes: list[Episode] | None, residual: str | None, residual_scale: float
+    env_config: dict[str, Any],
+    episodes: list[Episode] | None,
+    residual: str | None,
+    residual_scale: float,
+    curriculum: tuple[float, int] | None = None,
+    n_envs: int = 1,
 ) -> gym.Env:
     env = gym.make(ENV_NAME, config=env_config)
+    if curriculum is not None:
+        env = GoalCurriculum(env, curriculum[0], curriculum[1], n_envs)
     if episodes is not None:
         env = ManifestEpisodes(env, episodes)
     if residual is not None:

@@ -11,6 +11,8 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
        (per sample, H*2 -> forecast_dim), then   /
        summed over S with forecast_weights -----/
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
+    (joint=True: each agent's row also carries the robot state, relative velocity, distance and
+     the time and distance of closest approach at constant velocities)
     e -> masked mean over agents (B, agent_dim), masked max over agents (B, agent_dim)
     [r, mean, max, n_agents / N, o] -> Linear + ReLU -> features (B, features_dim)
 
@@ -38,6 +40,9 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 ROBOT_DIM = 7  # goal offset (2), goal distance, velocity (2), cos/sin heading
+#: Per-agent joint features (``joint=True``): relative velocity (2), distance, closest-approach
+#: time and distance, and the robot's own state (ROBOT_DIM) beside each agent.
+JOINT_DIM = 5 + ROBOT_DIM
 REQUIRED_KEYS = ("robot", "agents", "agents_mask")
 FORECAST_KEYS = ("forecast", "forecast_weights")
 OBSTACLE_KEY = "obstacles"
@@ -98,6 +103,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         forecast_dim: int = 32,
         obstacle_dim: int = 32,
         distance_scale: float = 10.0,
+        joint: bool = False,
+        horizon_s: float = 5.0,
     ):
         super().__init__(observation_space, features_dim)
         shapes = infer_crowd_shapes(observation_space, n_agents)
@@ -107,8 +114,10 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         self.horizon = shapes["horizon"]
         self.has_forecast = self.samples is not None
         self.distance_scale = float(distance_scale)
+        self.joint = bool(joint)
+        self.horizon_s = float(horizon_s)
         self.robot_net = _mlp([ROBOT_DIM, robot_dim, robot_dim])
-        agent_in = self.agent_width
+        agent_in = self.agent_width + (JOINT_DIM if self.joint else 0)
         if self.has_forecast:
             # each sample as (offset from robot, displacement from the agent's current position)
             self.forecast_net = _mlp([self.horizon * 4, forecast_dim, forecast_dim])
@@ -124,6 +133,31 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             self.obstacle_net = _mlp([self.rays, obstacle_dim, obstacle_dim])
             head_in += obstacle_dim
         self.head = _mlp([head_in, features_dim])
+
+    def _joint(self, robot: th.Tensor, agents: th.Tensor, offsets: th.Tensor) -> th.Tensor:
+        """(B, N, JOINT_DIM): the robot's state beside each agent and their closest approach.
+
+        Relative velocity, distance, and the time (over ``horizon_s``) and distance of the
+        closest approach if both kept their velocities: what says an agent is on a collision
+        course, which the agent encoder could not work out without the robot's own velocity.
+        """
+        n = offsets.shape[1]
+        rel_vel = agents[..., 2:4] - robot[:, None, 3:5]  # m/s
+        pos = offsets * self.distance_scale  # m, agent relative to robot
+        speed2 = (rel_vel * rel_vel).sum(-1).clamp(min=1e-6)
+        t_star = (-(pos * rel_vel).sum(-1) / speed2).clamp(0.0, self.horizon_s)
+        closest = (pos + rel_vel * t_star[..., None]).norm(dim=-1)
+        context = robot[:, None, :].expand(-1, n, -1)
+        return th.cat(
+            [
+                rel_vel,
+                pos.norm(dim=-1, keepdim=True) / self.distance_scale,
+                (t_star / self.horizon_s)[..., None],
+                closest[..., None] / self.distance_scale,
+                context,
+            ],
+            dim=-1,
+        )
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Features (B, features_dim) of a batch of flat observations."""
@@ -148,6 +182,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             weights = th.where(mask[..., None], weights, th.zeros_like(weights))
             summary = (self.forecast_net(traj) * weights[..., None]).sum(dim=2)
             parts.append(summary)
+        if self.joint:
+            parts.append(self._joint(robot, agents, offsets))
         per_agent = th.cat(parts, dim=-1)
         emb = self.agent_net(per_agent)
         keep = mask[..., None]

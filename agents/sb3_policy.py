@@ -5,11 +5,17 @@ A model is given by its run folder (``<run>/model.zip``) or a ``.zip`` (the fina
 up) names the algorithm, forecast and residual planner. `SB3Policy` adapts a loaded model to the
 planners' ``reset(env)`` / ``act(obs, env)`` interface; `trained_env_overrides` gives the
 observation, action and guidance settings an evaluation env must share with training.
+
+A run trained with observation normalisation keeps its VecNormalize statistics beside the
+model (``vecnormalize.pkl``; ``best/vecnormalize.pkl``; ``checkpoints/model_vecnormalize_<N>_steps.pkl``)
+and the policy applies them to every observation, so a loaded policy acts exactly as it did in
+training. A model or statistics file with a ``.sha256`` sidecar is checked against it on load.
 """
 
 from __future__ import annotations
 
 import json
+import pickle
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -17,9 +23,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.residual import ResidualController
 from agents.train_config import ALGOS
+from predictors.integrity import verify_sidecar
+
+#: The file of a model's VecNormalize statistics, by the model's file name (else ``vecnormalize.pkl``).
+CHECKPOINT_PREFIX = "model_"
 
 
 def _model_path(path: str | Path) -> Path:
@@ -66,7 +77,55 @@ def trained_env_overrides(path: str | Path) -> dict[str, Any]:
 def load_policy(path: str | Path, device: str = "auto") -> BaseAlgorithm:
     """Load a trained model from a run folder or a .zip (the algorithm is read from the run)."""
     model_path = _model_path(path)
-    return ALGOS[_algo_of(model_path)].load(model_path, device=device)
+    verify_sidecar(model_path, required=False)
+    try:
+        return ALGOS[_algo_of(model_path)].load(model_path, device=device)
+    except (zipfile.BadZipFile, KeyError, EOFError, pickle.UnpicklingError, json.JSONDecodeError) as exc:
+        raise ValueError(
+            f"{model_path} is not a readable SB3 model ({type(exc).__name__}: {exc}); expected the model.zip "
+            "of a `dilong agent train` run"
+        ) from None
+
+
+def normalization_path(model_path: str | Path) -> Path:
+    """Where the VecNormalize statistics of a saved model are (they may not exist)."""
+    model_path = _model_path(model_path)
+    stem = model_path.stem
+    if stem.startswith(CHECKPOINT_PREFIX) and stem.endswith("_steps"):  # CheckpointCallback's names
+        return model_path.with_name(f"{CHECKPOINT_PREFIX}vecnormalize_{stem[len(CHECKPOINT_PREFIX) :]}.pkl")
+    return model_path.with_name("vecnormalize.pkl")
+
+
+def load_normalization(model_path: str | Path, model: BaseAlgorithm, run: dict | None) -> VecNormalize | None:
+    """The observation statistics a model was trained with (None if its run normalised none).
+
+    A run that normalised observations but whose statistics file is missing, unreadable or made
+    for other observations is refused with one sentence naming the file.
+    """
+    keys = list((run or {}).get("config", {}).get("normalize_obs_keys") or [])
+    if not keys:
+        return None
+    path = normalization_path(model_path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path} is missing: the run normalised observations {keys}, so its policy cannot act without "
+            "the statistics saved beside the model"
+        )
+    verify_sidecar(path, required=False)
+    try:
+        with open(path, "rb") as fh:
+            stats = pickle.load(fh)
+    except Exception as exc:  # pickle raises many types for a damaged file
+        reason = f"{type(exc).__name__}: {exc}"
+        raise ValueError(f"{path} is not readable VecNormalize statistics ({reason})") from None
+    if not isinstance(stats, VecNormalize):
+        raise ValueError(f"{path} holds a {type(stats).__name__}, not VecNormalize statistics")
+    if stats.observation_space != model.observation_space or list(stats.norm_obs_keys or []) != keys:
+        raise ValueError(
+            f"{path} was saved for other observations than the model's (keys {stats.norm_obs_keys} vs "
+            f"{keys}, or other shapes): it belongs to another run"
+        )
+    return stats
 
 
 class SB3Policy:
@@ -79,8 +138,10 @@ class SB3Policy:
         deterministic: bool = True,
         residual: str | None = None,
         residual_scale: float = 1.0,
+        normalization: VecNormalize | None = None,
     ):
         self.model = model
+        self.normalization = normalization
         self.name = name
         self.deterministic = deterministic
         self.keys = list(model.observation_space.spaces)
@@ -95,11 +156,13 @@ class SB3Policy:
         config = run["config"] if run else {}
         if name is None:
             name = f"{config['algo']}-{config['forecast']}" if run else model_path.stem
+        model = load_policy(model_path, device=device)
         return cls(
-            load_policy(model_path, device=device),
+            model,
             name=name,
             residual=config.get("residual"),
             residual_scale=config.get("residual_scale", 1.0),
+            normalization=load_normalization(model_path, model, run),
         )
 
     def reset(self, env: gym.Env) -> None:
@@ -117,7 +180,10 @@ class SB3Policy:
 
     def act(self, obs: dict[str, np.ndarray], env: gym.Env | None = None) -> np.ndarray:
         """The model's action for one observation (keys the model lacks, e.g. forecasts, are dropped)."""
-        action, _ = self.model.predict({k: obs[k] for k in self.keys}, deterministic=self.deterministic)
+        seen = {k: obs[k] for k in self.keys}
+        if self.normalization is not None:
+            seen = self.normalization.normalize_obs(seen)
+        action, _ = self.model.predict(seen, deterministic=self.deterministic)
         if self.residual is not None:
             return self.residual.action(obs, action)
         return np.asarray(action, np.float32)

@@ -39,9 +39,9 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from agents.callbacks import ManifestEvalCallback, TqdmCallback
+from agents.callbacks import EpisodeLogCallback, ManifestEvalCallback, TqdmCallback
 from agents.envs import ENV_NAME, build_vec_env, default_eval_scenes, generate_eval_episodes, make_env_config
 from agents.features import CrowdFeaturesExtractor
 from agents.train_config import TrainConfig
@@ -51,6 +51,9 @@ from predictors.data import catalog
 from predictors.data.root import DataRoot
 
 log = logging.getLogger(__name__)
+
+#: The VecNormalize statistics of a run, beside its model.zip (applied when the policy is loaded).
+NORMALIZATION_FILE = "vecnormalize.pkl"
 
 
 def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
@@ -63,6 +66,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "agent_dim": config.agent_dim,
             "forecast_dim": config.forecast_dim,
             "obstacle_dim": config.obstacle_dim,
+            "joint": config.joint_features,
         },
         "net_arch": list(config.net_arch),
         "log_std_init": config.log_std_init,
@@ -77,7 +81,16 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
         "verbose": config.verbose,
     }
     if config.algo == "ppo":
-        return PPO("MultiInputPolicy", env, n_steps=config.n_steps, n_epochs=config.n_epochs, **common)
+        return PPO(
+            "MultiInputPolicy",
+            env,
+            n_steps=config.n_steps,
+            n_epochs=config.n_epochs,
+            gae_lambda=config.gae_lambda,
+            ent_coef=config.ent_coef,
+            clip_range=config.clip_range,
+            **common,
+        )
     return SAC(
         "MultiInputPolicy",
         env,
@@ -153,13 +166,23 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
             # oversubscribed CPU spinning OpenMP threads cut throughput severalfold
             th.set_num_threads(config.torch_threads)
         residual = {"residual": config.residual, "residual_scale": config.residual_scale}
-        env = build_vec_env(env_config, config.n_envs, config.start_method, **residual)
+        curriculum = (
+            None
+            if config.curriculum_start_seconds is None
+            else (config.curriculum_start_seconds, config.curriculum_steps)
+        )
+        train_episodes = read_manifest(config.train_episodes) if config.train_episodes else None
+        env = build_vec_env(
+            env_config, config.n_envs, config.start_method, config.workers, train_episodes,
+            curriculum=curriculum, **residual,
+        )  # fmt: skip
         eval_env = build_vec_env(eval_env_config, 1, episodes=episodes, **residual)
         eval_env.seed(config.eval_seed)
+        env, eval_env = _normalized(config, env, eval_env)
         model = build_model(config, env)
         model.set_logger(configure(str(out / "logs"), formats))
         cloning = _clone(config, env_config, model, progress) if config.bc_teacher else None
-        callbacks: list[BaseCallback] = []
+        callbacks: list[BaseCallback] = [EpisodeLogCallback(str(out / "logs" / "episodes.csv"))]
         evaluator = None
         if config.eval_freq > 0:
             evaluator = ManifestEvalCallback(
@@ -175,7 +198,10 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         if config.checkpoint_freq > 0:
             callbacks.append(
                 CheckpointCallback(
-                    max(1, config.checkpoint_freq // config.n_envs), str(out / "checkpoints"), "model"
+                    max(1, config.checkpoint_freq // config.n_envs),
+                    str(out / "checkpoints"),
+                    "model",
+                    save_vecnormalize=True,
                 )
             )
         if progress and not rich_bar:
@@ -191,6 +217,9 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
                 venv.close()
     with atomic_path(out / "model.zip", suffix=".zip") as tmp:
         model.save(tmp)
+    if isinstance(env, VecNormalize):
+        with atomic_path(out / NORMALIZATION_FILE) as tmp:
+            env.save(str(tmp))
     eval_seconds = evaluator.eval_seconds if evaluator is not None else 0.0
     steps = int(model.num_timesteps)
     atomic_write_json(
@@ -202,7 +231,11 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
             "eval_seconds": eval_seconds,
             "env_steps_per_second_excluding_eval": steps / max(wall - eval_seconds, 1e-9),
             "n_envs": config.n_envs,
-            "vec_env": f"SubprocVecEnv({config.start_method})" if config.n_envs > 1 else "DummyVecEnv",
+            "vec_env": (
+                f"BatchedSubprocVecEnv({config.workers} workers, {config.start_method})"
+                if config.workers > 1
+                else "DummyVecEnv"
+            ),
             "device": str(model.device),
             "torch_threads": torch_threads,
             "tensorboard": tensorboard,
@@ -232,6 +265,21 @@ def _clone(config: TrainConfig, env_config: dict[str, Any], model: BaseAlgorithm
         "rounds": rounds,
         "seconds": time.perf_counter() - start,
     }
+
+
+def _normalized(config: TrainConfig, env: VecEnv, eval_env: VecEnv) -> tuple[VecEnv, VecEnv]:
+    """The training and eval envs under VecNormalize when the config asks for it (else as they are).
+
+    The eval env normalises observations with the training statistics (``EvalCallback`` copies
+    them before each evaluation) and never updates them or scales its rewards.
+    """
+    keys = list(config.normalize_obs_keys)
+    if not keys and not config.normalize_reward:
+        return env, eval_env
+    common = {"norm_obs": bool(keys), "norm_obs_keys": keys or None, "gamma": config.gamma}
+    env = VecNormalize(env, norm_reward=config.normalize_reward, **common)
+    eval_env = VecNormalize(eval_env, training=False, norm_reward=False, **common)
+    return env, eval_env
 
 
 def _versions() -> dict[str, str]:

@@ -27,6 +27,8 @@ FORECASTS: dict[str, tuple[str, str]] = {
     "oracle": ("oracle", "forecast"),
     "dilong": ("dilong", "forecast"),
 }
+#: Observation keys VecNormalize may standardise (masks and weights are read as they are).
+NORMALIZABLE_KEYS = ("robot", "agents", "forecast", "obstacles")
 #: Env config keys TrainConfig sets itself (so env_config may not override them).
 OWNED_KEYS = ("scene", "data_root", "predictor")
 
@@ -40,13 +42,15 @@ class TrainConfig:
     scenes: list[str] = field(default_factory=lambda: ["synthetic:plaza"])  # scene ids or globs
     eval_scenes: list[str] | None = None  # None = the default held-apart scenes (catalog.scene_split)
     eval_episodes: str | None = None  # manifest path; None = generated from eval_scenes
+    train_episodes: str | None = None  # manifest the training envs replay in order; None = sampled
     n_eval_episodes: int = 10  # episodes of a generated eval manifest
     eval_seed: int = 0  # seed of a generated eval manifest (fixed across training seeds)
     eval_freq: int = 20_000  # env steps (all envs together) between evaluations; 0 = none
     checkpoint_freq: int = 50_000  # env steps between checkpoints; 0 = none
     allow_eval_overlap: bool = False  # permit evaluation scenes that are also training scenes
-    n_envs: int = 1  # parallel training envs (SubprocVecEnv when > 1)
-    start_method: str = "forkserver"  # SubprocVecEnv start method: "forkserver" or "spawn"
+    n_envs: int = 1  # training envs stepped together (one batch of policy inference a step)
+    workers: int = 1  # processes the envs are spread over (1: all in this one; agents.vec_env)
+    start_method: str = "forkserver"  # worker start method: "forkserver" or "spawn"
     total_steps: int = 200_000  # env steps (PPO rounds up to a whole rollout)
     seed: int = 0
     out: str | None = None  # run folder; None = runs/<algo>-<forecast>-seed<seed>
@@ -55,6 +59,9 @@ class TrainConfig:
     agent_dim: int = 64  # per-agent encoder width
     forecast_dim: int = 32  # forecast-trajectory MLP width
     obstacle_dim: int = 32  # range-scan MLP width
+    # each agent encoded beside the robot's state, with relative velocity and closest approach
+    # (agents.features: the encoder cannot tell a collision course without the robot's velocity)
+    joint_features: bool = True
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (in [-1, 1] action units)
     # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
@@ -69,6 +76,17 @@ class TrainConfig:
     residual_scale: float = 1.0
     learning_rate: float = 3e-4
     gamma: float = 0.99
+    gae_lambda: float = 0.95  # PPO: GAE lambda
+    ent_coef: float = 0.0  # PPO: entropy bonus
+    clip_range: float = 0.2  # PPO: policy ratio clip
+    # VecNormalize, saved with the model (vecnormalize.pkl) and applied when it is evaluated:
+    # returns scaled by their running std, and running mean/std of the named observation keys
+    normalize_reward: bool = False
+    normalize_obs_keys: list[str] = field(default_factory=list)
+    # goal curriculum (agents.curriculum): training goals first this many seconds of the replaced
+    # pedestrian's track ahead, growing to whole tracks over curriculum_steps (None: whole tracks)
+    curriculum_start_seconds: float | None = None
+    curriculum_steps: int = 300_000
     n_steps: int = 512  # PPO: rollout length per env
     batch_size: int = 128  # PPO minibatch / SAC batch
     n_epochs: int = 10  # PPO: epochs per rollout
@@ -104,12 +122,18 @@ class TrainConfig:
                 "bc_teacher and residual cannot be combined: imitation fits the policy's action, a "
                 "residual policy's action is a correction to its planner"
             )
-        counts = ("n_envs", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs")
+        counts = ("n_envs", "workers", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs")
         if self.bc_rounds < 0:
             raise ValueError(f"bc_rounds must be at least 0, got {self.bc_rounds}")
         for name in (*counts, "bc_steps", "bc_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        bad_keys = sorted(set(self.normalize_obs_keys) - set(NORMALIZABLE_KEYS))
+        if bad_keys:
+            raise ValueError(
+                f"normalize_obs_keys may name {list(NORMALIZABLE_KEYS)}, not {bad_keys} (masks and "
+                "forecast weights must stay as they are)"
+            )
         if self.torch_threads is not None and self.torch_threads < 1:
             raise ValueError(f"torch_threads must be None or at least 1, got {self.torch_threads}")
         clash = sorted(set(OWNED_KEYS) & set(self.env_config))

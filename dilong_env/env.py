@@ -28,6 +28,7 @@ from dilong_env.episodes import (
     check_episode,
     replace_episodes,
     sample_random_episode,
+    shorten_episode,
 )
 from dilong_env.forecasting import ForecastSet, PositionLog, online_history, select_forecasts
 from dilong_env.guidance import Route
@@ -219,6 +220,22 @@ class DiLongCrowdEnv(gym.Env):
         self._state = self._start_episode(episode)
         self._update_forecast()
         return self._observe(), self._info({})
+
+    def shortened_episode(self, episode: Episode, seconds: float) -> Episode:
+        """``episode`` cut to its pedestrian's first ``seconds`` (`dilong_env.episodes.shorten_episode`).
+
+        The original comes back when the cut goal leaves the robot no room (it must pass the
+        same checks as any explicit episode) or the episode cannot be cut.
+        """
+        replay = self._scene_assets(episode.scene).replay
+        short = shorten_episode(episode, replay, seconds, self.config["episode"])
+        if short is episode:
+            return episode
+        try:
+            self.check_episode(short)
+        except ValueError:
+            return episode
+        return short
 
     def check_episode(self, episode: Episode, where: str = "episode") -> None:
         """Refuse an episode its scene cannot run (`dilong_env.episodes.check_episode`: bounds, free

@@ -16,6 +16,7 @@ hand-written episode cannot run silently wrong; one WITH a checksum is always ve
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import numbers
@@ -384,3 +385,25 @@ class ReplayWithFreeStartGoal:
 def _is_free(free: np.ndarray, xy: np.ndarray, mpp: float) -> bool:
     col, row = int(xy[0] / mpp), int(xy[1] / mpp)
     return 0 <= row < free.shape[0] and 0 <= col < free.shape[1] and bool(free[row, col])
+
+
+def shorten_episode(episode: Episode, replay, seconds: float, episode_cfg: dict) -> Episode:
+    """A replace-protocol episode cut to the first ``seconds`` of its pedestrian's track.
+
+    The goal becomes where the replaced pedestrian was ``seconds`` after the start (a point it
+    reached, so the shorter task stays feasible) and the time limit the configured factor of
+    that time. Episodes of the random protocol, and tracks no longer than ``seconds``, are
+    returned as they are. Curricula of goal distance (`agents.curriculum`) are built on this.
+    """
+    if episode.protocol != "replace" or episode.replaced_agent is None or seconds <= 0:
+        return episode
+    i = replay.index_of(episode.replaced_agent)
+    t_goal = episode.start_time + seconds
+    if t_goal >= float(replay.spans[i, 1]):
+        return episode
+    pos, valid = replay.positions_at(np.array([i]), np.array([t_goal]))
+    if not valid.all():
+        return episode
+    limit = min(episode.time_limit, episode_cfg["time_limit_factor"] * seconds)
+    goal = (float(pos[0, 0, 0]), float(pos[0, 0, 1]))
+    return dataclasses.replace(episode, goal=goal, time_limit=float(limit))

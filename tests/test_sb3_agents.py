@@ -293,7 +293,8 @@ def test_kinematics_policy_accepts_forecast_observations() -> None:
 
 def test_subprocess_vec_env_with_forkserver() -> None:
     config = TrainConfig(forecast="none", env_config=FAST_ENV)
-    venv = build_vec_env(make_env_config(config, ["synthetic:plaza"]), 2, start_method="forkserver")
+    env_config = make_env_config(config, ["synthetic:plaza"])
+    venv = build_vec_env(env_config, 2, start_method="forkserver", workers=2)
     try:
         venv.seed(0)
         obs = venv.reset()
@@ -303,5 +304,6 @@ def test_subprocess_vec_env_with_forkserver() -> None:
             obs, _, dones, infos = venv.step(np.zeros((2, 2), np.float32))
             finished += [info for info, done in zip(infos, dones, strict=True) if done]
         assert finished and all("episode" in i and "is_success" in i for i in finished)
+        assert all(i["is_success"] == i["success"] for i in finished)
     finally:
         venv.close()
