@@ -25,6 +25,7 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
         "scenes": args.scenes,
         "eval_episodes": str(resolve_manifest(args.eval_episodes)) if args.eval_episodes else None,
         "n_envs": args.n_envs,
+        "workers": args.workers,
         "total_steps": args.steps,
         "seed": args.seed,
         "out": str(args.out) if args.out else None,
@@ -102,7 +103,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="held-apart manifest: a path or a shipped name (sdd-test, plaza-5; default: generated)",
     )
-    p.add_argument("--n-envs", type=int, default=1, help="SubprocVecEnv workers (1: DummyVecEnv)")
+    p.add_argument("--n-envs", type=int, default=1, help="envs stepped together (default 1)")
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes the envs are spread over (default 1: this one)"
+    )
     p.add_argument("--steps", type=int, default=200_000, help="total env steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
