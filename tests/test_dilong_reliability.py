@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_dilong_training import TINY_CROP, TINY_MODEL
 
 from benchmarks.cli.main import main
 from predictors.dilong import training
@@ -26,16 +27,6 @@ from predictors.dilong.training import (
     train_dilong,
 )
 
-TINY_MODEL = {
-    "unet_encoder": [4, 4, 8, 8, 8],
-    "unet_decoder": [8, 8, 8, 4, 4],
-    "unet_centre": 8,
-    "d_model": 16,
-    "n_layers": 1,
-    "n_heads": 2,
-    "ttst_draws": 500,
-}
-TINY_CROP = {"grid": 32, "meters_per_cell": 2.0}
 CLI_TINY = ["--max-train-windows", "16", "--val-max-windows", "8", "--batch-size", "8", "--seed", "3",
             "--model-overrides", json.dumps(TINY_MODEL), "--crop-overrides", json.dumps(TINY_CROP),
             "--quiet"]  # fmt: skip
