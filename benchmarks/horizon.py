@@ -11,6 +11,10 @@ horizon is scored on its own test windows: longer ones keep only the longer trac
 (``--stride``, default 5 s) because long windows of the raw videos are few.
 
     python -m benchmarks.horizon [--data-root R] [--out DIR] [--epochs 15] [--quick]
+        [--backend ray [--address ADDR]]
+
+Each training and scoring is a job (`jobs`, `benchmarks.grid`): ``--backend ray`` runs them on Ray
+with the same results, and finished ones are recorded under ``<runs>/jobs`` so a rerun skips them.
 """
 
 from __future__ import annotations
@@ -20,21 +24,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tqdm.auto import tqdm
-
+from benchmarks.grid import Job, Resources
 from benchmarks.machine import publish, save_figure
 from benchmarks.sweeps import (
+    SETUP_ERRORS,
     SweepBudget,
     add_sweep_arguments,
     cap,
+    report_failures,
+    run_jobs,
     score,
+    scoring,
     sweep_payload,
     sweep_setup,
-    train_point,
+    training_job,
 )
 from predictors.tables import format_table
 
 NAME = "horizon"
+MODULE = "benchmarks.horizon"  # where the jobs' functions are (also when run as __main__)
 BASELINES = ("cv", "cv-sampled", "linear")
 #: benchmark dataset -> (catalog dataset of the test windows, Di-Long training dataset)
 DATASETS = {"sdd": ("sdd", "sdd-raw"), "ind": ("ind", "ind"), "synthetic": ("synthetic", "synthetic")}
@@ -51,48 +59,108 @@ def run(
     stride: int,
     with_dilong: bool = True,
     progress: bool = True,
-) -> list[dict[str, Any]]:
-    """One record per (horizon, method) with ADE/FDE mean and std over seeds."""
-    from predictors.baselines import ConstantVelocitySampled
+    runner: Any = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """(one record per (horizon, method) with ADE/FDE mean and std over seeds, failed jobs by name).
+
+    Each baseline scoring, Di-Long training and Di-Long scoring is a job (`jobs`), run by
+    ``runner`` (default: here, one after another); the records keep the plan's order.
+    """
+    planned = jobs(dataset, horizons, budget, data_root, runs, stride, with_dilong)
+    grid = run_jobs(planned, runs, runner, progress, "horizon sweep")
+    records = [grid.results[j.name] for j in planned if j.fn.startswith(MODULE) and j.name in grid.results]
+    return records, grid.failed
+
+
+def jobs(
+    dataset: str,
+    horizons: list[int],
+    budget: SweepBudget,
+    data_root: str | None,
+    runs: Path,
+    stride: int,
+    with_dilong: bool = True,
+) -> list[Job]:
+    """The sweep's jobs: per horizon the baselines' scorings, then Di-Long's training and scoring."""
+    _, train_dataset = DATASETS[dataset]
+    planned = []
+    for horizon in horizons:
+        window = {"obs_len": OBS_LEN, "pred_len": horizon, "fps": 1.0, "stride": stride}
+        where = {"dataset": dataset, "window": window, "budget": scoring(budget), "data_root": data_root}
+        for name in BASELINES:
+            planned.append(
+                Job(
+                    f"{horizon} s: {name}",
+                    f"{MODULE}:score_baseline",
+                    {"method": name, **where},
+                    permanent=SETUP_ERRORS,
+                )
+            )
+        if not with_dilong:
+            continue
+        crop = {"meters_per_cell": BASE_METERS_PER_CELL * max(horizon, 30) / 30}
+        train = training_job(f"{horizon} s: dilong training", runs / f"horizon_{horizon}s", train_dataset,
+                             budget, data_root, window=window, crop=crop)  # fmt: skip
+        planned.append(train)
+        planned.append(Job(f"{horizon} s: dilong", f"{MODULE}:score_dilong", {"crop": crop, **where},
+                           Resources.for_device(budget.threads, "cpu"), after=(train.name,),
+                           permanent=SETUP_ERRORS))  # fmt: skip
+    return planned
+
+
+def _windows(dataset: str, window: dict[str, Any], budget: SweepBudget, data_root: str | None) -> tuple:
+    """(training windows, capped test windows, the record's where-fields) of one horizon."""
     from predictors.data import catalog
     from predictors.data.windows import WindowConfig
+
+    windows_of, _ = DATASETS[dataset]
+    config = WindowConfig(**window)
+    train = catalog.load_windows(windows_of, "long", "train", data_root, config=config)
+    test = cap(catalog.load_windows(windows_of, "long", "test", data_root, config=config),
+               budget.max_test_windows)  # fmt: skip
+    return (
+        train,
+        test,
+        {"horizon_s": window["pred_len"], "train_windows": len(train), "test_windows": len(test)},
+    )
+
+
+def score_baseline(
+    method: str, dataset: str, window: dict[str, Any], budget: dict[str, Any], data_root: str | None
+) -> dict[str, Any]:
+    """One baseline's record at one horizon (a job)."""
+    from predictors.baselines import ConstantVelocitySampled
     from predictors.protocol import ForecastSetting
     from predictors.registry import make_predictor
 
-    windows_of, train_dataset = DATASETS[dataset]
-    pixels = dataset == "sdd"
-    records = []
-    steps = len(horizons) * (len(BASELINES) + int(with_dilong))
-    with tqdm(total=steps, desc="horizon sweep", disable=not progress, unit="run") as bar:
-        for horizon in horizons:
-            window = {"obs_len": OBS_LEN, "pred_len": horizon, "fps": 1.0, "stride": stride}
-            config = WindowConfig(**window)
-            train = catalog.load_windows(windows_of, "long", "train", data_root, config=config)
-            test = cap(catalog.load_windows(windows_of, "long", "test", data_root, config=config),
-                       budget.max_test_windows)  # fmt: skip
-            where = {"horizon_s": horizon, "train_windows": len(train), "test_windows": len(test)}
-            for name in BASELINES:
-                bar.set_postfix(horizon=horizon, method=name)
-                if name == "cv-sampled":
-                    predictor = ConstantVelocitySampled.fit(train.obs, train.fut, fps=1.0)
-                else:
-                    predictor = make_predictor(
-                        name, setting=ForecastSetting(f"{horizon} s", 1.0, OBS_LEN, horizon)
-                    )
-                records.append({"method": name, **where, **score(predictor, test, budget, data_root, pixels)})
-                bar.update(1)
-            if not with_dilong:
-                continue
-            bar.set_postfix(horizon=horizon, method="dilong (training)")
-            crop = {"meters_per_cell": BASE_METERS_PER_CELL * max(horizon, 30) / 30}
-            best = train_point(runs / f"horizon_{horizon}s", train_dataset, budget, data_root,
-                               window=window, crop=crop)  # fmt: skip
-            predictor = make_predictor("dilong", checkpoint=str(best))
-            bar.set_postfix(horizon=horizon, method="dilong")
-            records.append({"method": "dilong", **where, "checkpoint": str(best), "crop": crop,
-                            **score(predictor, test, budget, data_root, pixels)})  # fmt: skip
-            bar.update(1)
-    return records
+    scored = SweepBudget(**budget)
+    train, test, where = _windows(dataset, window, scored, data_root)
+    horizon = window["pred_len"]
+    if method == "cv-sampled":
+        predictor = ConstantVelocitySampled.fit(train.obs, train.fut, fps=1.0)
+    else:
+        predictor = make_predictor(method, setting=ForecastSetting(f"{horizon} s", 1.0, OBS_LEN, horizon))
+    return {"method": method, **where, **score(predictor, test, scored, data_root, dataset == "sdd")}
+
+
+def score_dilong(
+    crop: dict[str, Any],
+    dataset: str,
+    window: dict[str, Any],
+    budget: dict[str, Any],
+    data_root: str | None,
+    inputs: dict[str, Any],
+) -> dict[str, Any]:
+    """The record of the Di-Long its training job (the one input) trained for one horizon (a job)."""
+    from predictors.registry import make_predictor
+
+    scored = SweepBudget(**budget)
+    _, test, where = _windows(dataset, window, scored, data_root)
+    (trained,) = inputs.values()
+    best = trained["checkpoint"]
+    predictor = make_predictor("dilong", checkpoint=best)
+    return {"method": "dilong", **where, "checkpoint": best, "crop": crop,
+            **score(predictor, test, scored, data_root, dataset == "sdd")}  # fmt: skip
 
 
 def markdown(payload: dict[str, Any]) -> str:
@@ -148,8 +216,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if any(h < 1 for h in args.horizons) or args.stride < 1:
         parser.error("--horizons and --stride must be positive whole seconds")
-    dataset, horizons, budget, data_root, runs = sweep_setup(parser, args, NAME, args.horizons, [10, 20])
-    records = run(dataset, horizons, budget, data_root, runs, args.stride, not args.no_dilong, not args.quiet)
+    dataset, horizons, budget, data_root, runs, runner = sweep_setup(
+        parser, args, NAME, args.horizons, [10, 20]
+    )
+    records, failed = run(dataset, horizons, budget, data_root, runs, args.stride, not args.no_dilong,
+                          not args.quiet, runner)  # fmt: skip
+    if not records:
+        return report_failures(NAME, failed) or 1
     data = {
         "sdd": "raw SDD annotations present under the data root, split by video",
         "ind": "inD recordings, split by recording",
@@ -165,11 +238,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{dataset} with the cpu preset for {budget.epochs} epochs per horizon, each horizon scored on "
         "its own windows (longer horizons keep only longer tracks), std over sampling seeds only",
         records=records,
+        **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, args.out / f"{NAME}.png", budget.samples)
     publish(args.out, NAME, payload, markdown(payload))
-    return 0
+    return report_failures(NAME, failed)
 
 
 if __name__ == "__main__":

@@ -4,11 +4,16 @@ A sweep point trains one ``cpu``-preset Di-Long with some overrides into ``runs/
 when an earlier, interrupted sweep left a ``last.pt`` there, so a rerun only finishes what is
 missing) and scores its student, and the baselines, on the test windows with best-of-K ADE/FDE
 over several sampling seeds.
+
+Every sweep is a grid of jobs (`benchmarks.grid`): `training_job` (one `train_point`, the shared
+unit of the Di-Long sweeps: horizon, teacher length, seeds, ablations) and one scoring job per
+method and point, run by `run_jobs` on the runner ``--backend`` asks for, with each finished job
+recorded under ``<runs>/jobs`` so a rerun skips it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +35,9 @@ class SweepBudget:
     val_max_windows: int = 256
     seeds: int = 3  # sampling runs per method; mean and std over them
     samples: int = 20  # K of best-of-K
-    threads: int | None = None  # torch threads for training
+    threads: int | None = None  # torch threads (the CPUs a job takes; None: 1)
     model: dict[str, Any] = field(default_factory=dict)  # DiLongConfig overrides for every point
+    device: str = "cpu"  # Di-Long training device ("cuda": each training job takes a GPU)
 
     @classmethod
     def quick(cls) -> SweepBudget:
@@ -63,6 +69,7 @@ def train_point(
         seed=seed,
         data_root=data_root,
         threads=budget.threads,
+        device=budget.device,
         max_train_windows=budget.max_train_windows,
         val_max_windows=budget.val_max_windows,
         window=dict(window or {}),
@@ -77,6 +84,73 @@ def train_point(
         _check_same_setup(out, config.to_dict())
     train_dilong(config, resume=resume, progress=False)
     return out / "best.pt"
+
+
+def train_point_job(
+    out: str,
+    dataset: str,
+    budget: dict[str, Any],
+    data_root: str | None,
+    window: dict[str, Any] | None = None,
+    model: dict[str, Any] | None = None,
+    crop: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """`train_point` as a grid job (plain arguments in, ``{"checkpoint": path}`` out)."""
+    best = train_point(Path(out), dataset, SweepBudget(**budget), data_root, window, model, crop, seed)
+    return {"checkpoint": str(best)}
+
+
+#: Errors a retry cannot mend (no data, a run folder trained otherwise): reported at once.
+SETUP_ERRORS = ("DataError", "FileNotFoundError", "ValueError")
+
+
+def training_job(
+    name: str,
+    out: Path,
+    dataset: str,
+    budget: SweepBudget,
+    data_root: str | None,
+    window: dict[str, Any] | None = None,
+    model: dict[str, Any] | None = None,
+    crop: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> Any:
+    """The `Job` of one sweep point's training: ``budget.threads`` CPUs (1 by default), a GPU
+    where ``budget.device`` is CUDA."""
+    from benchmarks.grid import Job, Resources
+
+    config = {"out": str(out), "dataset": dataset, "budget": asdict(budget), "data_root": data_root,
+              "window": window, "model": model, "crop": crop, "seed": seed}  # fmt: skip
+    resources = Resources.for_device(budget.threads, budget.device)
+    return Job(name, "benchmarks.sweeps:train_point_job", config, resources, permanent=SETUP_ERRORS)
+
+
+def scoring(budget: SweepBudget) -> dict[str, Any]:
+    """The budget fields a scoring job depends on (so a longer training does not rescore baselines)."""
+    return {"max_test_windows": budget.max_test_windows, "seeds": budget.seeds, "samples": budget.samples}
+
+
+def run_jobs(jobs: list[Any], runs: Path, runner: Any, progress: bool, desc: str) -> Any:
+    """Run a sweep's jobs (`benchmarks.grid.run_grid`), recording finished ones in ``runs/jobs``."""
+    from benchmarks.grid import run_grid
+
+    return run_grid(jobs, runner, records=runs / "jobs", progress=progress, desc=desc)
+
+
+def report_failures(name: str, failed: dict[str, Any]) -> int:
+    """Print each failed job (stderr, the last line a one-line summary); 1 if any failed, else 0."""
+    import sys
+
+    if not failed:
+        return 0
+    for job, why in failed.items():
+        print(f"{name}: job {job!r} failed: {why}", file=sys.stderr)
+    first, why = next(((j, w) for j, w in failed.items() if getattr(w, "type", None) != "NotRun"),
+                      next(iter(failed.items())))  # fmt: skip
+    print(f"{name}: {len(failed)} job(s) failed, the first {first!r} with {why}; the others' results are "
+          "kept and a rerun runs only what is missing", file=sys.stderr)  # fmt: skip
+    return 1
 
 
 def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
@@ -98,28 +172,36 @@ def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
 
 def add_sweep_arguments(parser, datasets: dict, point: str) -> None:
     """The options `sweep_setup` reads, shared by every sweep (``point``: what one sweep point is)."""
+    from benchmarks.grid import add_backend_arguments
     from benchmarks.machine import add_io_arguments
 
     add_io_arguments(parser)
+    add_backend_arguments(parser)
     parser.add_argument(
         "--runs", type=Path, default=None, help="Di-Long checkpoints (default: OUT/runs, beside the results)"
     )
     parser.add_argument("--dataset", choices=sorted(datasets), default="sdd")
     parser.add_argument("--epochs", type=int, default=15, help=f"Di-Long training epochs per {point}")
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--threads", type=int, default=None, help=f"CPUs (torch threads) of each {point}'s jobs"
+    )
+    parser.add_argument("--device", default="cpu", help="Di-Long training device (cuda: a GPU per training)")
     parser.add_argument("--quick", action="store_true", help=f"embedded plaza, 2 {point}s, tiny training")
     parser.add_argument("--quiet", action="store_true")
 
 
 def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[int]) -> tuple:
-    """(dataset, sorted points, budget, data_root, runs folder) of a sweep's command line.
+    """(dataset, sorted points, budget, data_root, runs folder, runner) of a sweep's command line.
 
     ``--quick`` is the embedded plaza with ``quick_points`` and `SweepBudget.quick`; otherwise a
-    real dataset needs a data root (``--data-root`` or ``$DILONG_DATA_ROOT``).
+    real dataset needs a data root (``--data-root`` or ``$DILONG_DATA_ROOT``). The runner is the
+    one ``--backend`` / ``--address`` / ``--retries`` ask for (`benchmarks.grid`).
     """
+    from benchmarks.grid import runner_from_args
 
     check_budget_args(parser, args)
+    runner = runner_from_args(parser, args)
     data_root = DataRoot.resolve(args.data_root).config_value
     if args.quick:
         dataset, chosen, budget = "synthetic", list(quick_points), SweepBudget.quick()
@@ -128,8 +210,10 @@ def sweep_setup(parser, args, name: str, points: list[int], quick_points: list[i
             parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
         dataset, chosen = args.dataset, sorted(set(points))
         budget = SweepBudget(epochs=args.epochs, seeds=args.seeds, threads=args.threads)
+    budget.threads = args.threads
+    budget.device = getattr(args, "device", "cpu")
     runs = args.runs if args.runs is not None else args.out / "runs"
-    return dataset, chosen, budget, data_root, runs / f"{name}-{'quick' if args.quick else dataset}"
+    return dataset, chosen, budget, data_root, runs / f"{name}-{'quick' if args.quick else dataset}", runner
 
 
 def sweep_payload(name: str, args, dataset: str, budget: SweepBudget, **fields: Any) -> dict[str, Any]:

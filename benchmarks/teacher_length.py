@@ -8,6 +8,10 @@ measured in the same run: the student trained without distillation at the same b
 cv-sampled. The paper ran this on inD; ``--dataset synthetic`` (and ``--quick``) use the plaza.
 
     python -m benchmarks.teacher_length [--data-root R] [--out DIR] [--epochs 15] [--quick]
+        [--backend ray [--address ADDR]]
+
+Each training and scoring is a job (`jobs`, `benchmarks.grid`): ``--backend ray`` runs them on Ray
+with the same results, and finished ones are recorded under ``<runs>/jobs`` so a rerun skips them.
 """
 
 from __future__ import annotations
@@ -17,21 +21,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tqdm.auto import tqdm
-
+from benchmarks.grid import Job, Resources
 from benchmarks.machine import publish, save_figure
 from benchmarks.sweeps import (
+    SETUP_ERRORS,
     SweepBudget,
     add_sweep_arguments,
     cap,
+    report_failures,
+    run_jobs,
     score,
+    scoring,
     sweep_payload,
     sweep_setup,
-    train_point,
+    training_job,
 )
 from predictors.tables import format_table
 
 NAME = "teacher_length"
+MODULE = "benchmarks.teacher_length"  # where the jobs' functions are (also when run as __main__)
 OBS_S = 5  # t_p of the long-term protocol
 PRED_S = 30  # t_f of the long-term protocol
 #: benchmark dataset -> (catalog dataset of the windows, Di-Long training dataset)
@@ -45,38 +53,82 @@ def run(
     data_root: str | None,
     runs: Path,
     progress: bool = True,
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """(one record per anchor, the reference rows: no distillation and cv-sampled)."""
-    from predictors.baselines import ConstantVelocitySampled
+    runner: Any = None,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
+    """(one record per anchor, the reference rows: no distillation and cv-sampled, failed jobs).
+
+    Each training and scoring is a job (`jobs`), run by ``runner`` (default: here, one after
+    another); the records keep the plan's order.
+    """
+    planned = jobs(dataset, anchors, budget, data_root, runs)
+    grid = run_jobs(planned, runs, runner, progress, "teacher length sweep")
+    done = grid.results
+    records = []
+    for anchor in anchors:
+        name = f"anchor {anchor} s"
+        if name in done:
+            scored = done[name]
+            records.append({"anchor_s": anchor, "teacher_obs_s": OBS_S + anchor, **scored})
+    references = [{"method": method, **done[name]} for name, method in REFERENCES.items() if name in done]
+    return records, references, grid.failed
+
+
+#: Reference job name -> its row's method.
+REFERENCES = {"no distillation": "Di-Long w/o distillation", "cv-sampled": "cv-sampled"}
+
+
+def jobs(
+    dataset: str, anchors: list[int], budget: SweepBudget, data_root: str | None, runs: Path
+) -> list[Job]:
+    """A training and a scoring job per anchor, then the no-distillation pair and cv-sampled."""
+    _, train_dataset = DATASETS[dataset]
+    where = {"dataset": dataset, "budget": scoring(budget), "data_root": data_root}
+    cpus = Resources.for_device(budget.threads, "cpu")
+    planned = []
+    points = [(f"anchor {a} s", f"anchor_{a}s", {"anchor": a, "distillation": "full"}) for a in anchors]
+    points.append(("no distillation", "no_distillation", {"distillation": "none"}))
+    for name, folder, model in points:
+        train = training_job(
+            f"{name}: training", runs / folder, train_dataset, budget, data_root, model=model
+        )
+        planned += [train, Job(name, f"{MODULE}:score_student", where, cpus, (train.name,), SETUP_ERRORS)]
+    planned.append(Job("cv-sampled", f"{MODULE}:score_cv_sampled", where, permanent=SETUP_ERRORS))
+    return planned
+
+
+def _test(dataset: str, budget: SweepBudget, data_root: str | None) -> Any:
     from predictors.data import catalog
+
+    windows_of, _ = DATASETS[dataset]
+    return cap(catalog.load_windows(windows_of, "long", "test", data_root), budget.max_test_windows)
+
+
+def score_student(
+    dataset: str, budget: dict[str, Any], data_root: str | None, inputs: dict[str, Any]
+) -> dict[str, Any]:
+    """The student its training job (the one input) trained, scored on the test windows (a job)."""
     from predictors.registry import make_predictor
 
-    windows_of, train_dataset = DATASETS[dataset]
-    pixels = dataset == "sdd"
-    test = cap(catalog.load_windows(windows_of, "long", "test", data_root), budget.max_test_windows)
-    records, references = [], []
-    with tqdm(total=len(anchors) + 2, desc="teacher length sweep", disable=not progress, unit="run") as bar:
-        for anchor in anchors:
-            bar.set_postfix(teacher_s=OBS_S + anchor)
-            best = train_point(runs / f"anchor_{anchor}s", train_dataset, budget, data_root,
-                               model={"anchor": anchor, "distillation": "full"})  # fmt: skip
-            predictor = make_predictor("dilong", checkpoint=str(best))
-            records.append({"anchor_s": anchor, "teacher_obs_s": OBS_S + anchor, "checkpoint": str(best),
-                            **score(predictor, test, budget, data_root, pixels)})  # fmt: skip
-            bar.update(1)
-        bar.set_postfix(reference="no distillation")
-        best = train_point(runs / "no_distillation", train_dataset, budget, data_root,
-                           model={"distillation": "none"})  # fmt: skip
-        predictor = make_predictor("dilong", checkpoint=str(best))
-        references.append({"method": "Di-Long w/o distillation", "checkpoint": str(best),
-                           **score(predictor, test, budget, data_root, pixels)})  # fmt: skip
-        bar.update(1)
-        bar.set_postfix(reference="cv-sampled")
-        train = catalog.load_windows(windows_of, "long", "train", data_root)
-        predictor = ConstantVelocitySampled.fit(train.obs, train.fut, fps=1.0)
-        references.append({"method": "cv-sampled", **score(predictor, test, budget, data_root, pixels)})
-        bar.update(1)
-    return records, references
+    scored = SweepBudget(**budget)
+    (trained,) = inputs.values()
+    predictor = make_predictor("dilong", checkpoint=trained["checkpoint"])
+    test = _test(dataset, scored, data_root)
+    return {
+        "checkpoint": trained["checkpoint"],
+        **score(predictor, test, scored, data_root, dataset == "sdd"),
+    }
+
+
+def score_cv_sampled(dataset: str, budget: dict[str, Any], data_root: str | None) -> dict[str, Any]:
+    """cv-sampled fitted on the training windows, scored on the test windows (a job)."""
+    from predictors.baselines import ConstantVelocitySampled
+    from predictors.data import catalog
+
+    scored = SweepBudget(**budget)
+    windows_of, _ = DATASETS[dataset]
+    train = catalog.load_windows(windows_of, "long", "train", data_root)
+    predictor = ConstantVelocitySampled.fit(train.obs, train.fut, fps=1.0)
+    return score(predictor, _test(dataset, scored, data_root), scored, data_root, dataset == "sdd")
 
 
 def markdown(payload: dict[str, Any]) -> str:
@@ -129,8 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     bad = [a for a in args.anchors if not 0 <= a < PRED_S]
     if bad:
         parser.error(f"--anchors must lie in [0, {PRED_S}) s (the teacher must predict something); got {bad}")
-    dataset, anchors, budget, data_root, runs = sweep_setup(parser, args, NAME, args.anchors, [0, 15])
-    records, references = run(dataset, anchors, budget, data_root, runs, not args.quiet)
+    dataset, anchors, budget, data_root, runs, runner = sweep_setup(parser, args, NAME, args.anchors, [0, 15])
+    records, references, failed = run(dataset, anchors, budget, data_root, runs, not args.quiet, runner)
+    if not records and not references:
+        return report_failures(NAME, failed) or 1
     data = {"sdd": "processed SDD long-term windows (Y-Net split)", "synthetic": "the embedded plaza"}[
         dataset
     ]
@@ -145,11 +199,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{OBS_S + max(anchors)} s because t_a < t_f; std over sampling seeds only",
         records=records,
         references=references,
+        **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, references, args.out / f"{NAME}.png", budget.samples)
     publish(args.out, NAME, payload, markdown(payload))
-    return 0
+    return report_failures(NAME, failed)
 
 
 if __name__ == "__main__":
