@@ -7,13 +7,14 @@ embedded scene's held-apart seed): goal and social-force (no forecasts), forecas
 oracle / dilong, and every trained SB3 policy given with ``--policy LABEL=PATH.zip`` (its
 forecast and observation layout come from the model's saved run config). Per row: success,
 collision and timeout rates, time to goal and path length (over successes), personal-space
-share, each with a 95 % percentile-bootstrap interval over episodes (`agents.evaluation`).
+share, each with a 95 % interval (rates: Wilson; means: BCa bootstrap over episodes;
+`agents.intervals`).
 
 "Value of prediction": paired per-episode differences of success and collision between two rows
 on the same episodes (forecast-MPC dilong - cv, oracle - cv, oracle - dilong, cv - none, cv -
 goal; trained policies of one algorithm, and of one residual planner if any, dilong - cv, cv -
-none, dilong - none), the mean with a paired bootstrap 95 % interval (episodes resampled, both
-rows together).
+none, dilong - none), the mean with a paired 95 % interval (Tango's score interval for rates, a
+BCa bootstrap over episodes, both rows together, otherwise).
 
 Forecast-MPC with forecast "none" sees the kinematics observation only: the planner then
 extrapolates every agent at its observed velocity, so that row is the "no prediction beyond
@@ -30,6 +31,7 @@ forecast-MPC with cv and oracle (no data needed; for CI).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections.abc import Sequence
@@ -39,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.grid import Job, Resources, add_backend_arguments, fingerprint, run_grid, runner_from_args
 from benchmarks.machine import describe_machine, machine_info, save_figure, write_results
 from predictors.data.root import DataRoot
 from predictors.tables import format_table
@@ -129,25 +132,30 @@ def paired_delta(
     seed: int = 0,
     level: float = 0.95,
 ) -> dict[str, Any]:
-    """Mean of ``a[metric] - b[metric]`` over the episodes both ran, with a paired bootstrap CI.
+    """Mean of ``a[metric] - b[metric]`` over the episodes both ran, with a paired 95 % interval.
 
-    Episodes are matched by ``(scene, index)``; booleans count as 0 / 1 and episodes where either
-    value is missing are left out. The interval resamples episodes (both rows of an episode
-    together) with a generator seeded by ``seed``. Returns ``{"delta", "delta_ci", "n"}`` (None
-    and None without common episodes).
+    Episodes are matched by ``(scene, index)``; episodes where either value is missing are left
+    out. A boolean metric (success, collision) gets Tango's score interval for paired rates,
+    which stays honest when the pairs agree; others a BCa bootstrap of the per-episode
+    differences seeded by ``seed`` (`agents.intervals`). Returns ``{"delta", "delta_ci", "n"}``
+    (None and None without common episodes).
     """
-    from agents.evaluation import bootstrap_ci
+    from agents.intervals import mean_interval, paired_rate_difference
 
     by_key = {(r.get("scene"), r["index"]): r for r in b}
-    diffs = []
+    pairs = []
     for r in a:
         other = by_key.get((r.get("scene"), r["index"]))
         if other is None or r.get(metric) is None or other.get(metric) is None:
             continue
-        diffs.append(float(r[metric]) - float(other[metric]))
-    if not diffs:
+        pairs.append((r[metric], other[metric]))
+    if not pairs:
         return {"delta": None, "delta_ci": None, "n": 0}
-    ci = bootstrap_ci(diffs, n_boot, seed, level)
+    if all(isinstance(v, bool) for pair in pairs for v in pair):
+        delta, ci = paired_rate_difference([p[0] for p in pairs], [p[1] for p in pairs], level)
+        return {"delta": float(delta), "delta_ci": ci, "n": len(pairs)}
+    diffs = [float(x) - float(y) for x, y in pairs]
+    ci = mean_interval(diffs, level, seed, n_boot)
     return {"delta": float(np.mean(diffs)), "delta_ci": ci, "n": len(diffs)}
 
 
@@ -280,8 +288,14 @@ def run(
     checkpoint: str | None = None,
     progress: bool = True,
     guidances: Sequence[str] = ("direct",),
+    runner: Any = None,
+    records_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Run every row on every manifest; the payload's ``records``, ``deltas``, ``data`` and ``notes``.
+
+    Each (manifest, row) is a grid job (`row_job`) run by ``runner`` (default: here, one after
+    another; `benchmarks.grid`), recorded in ``records_dir`` (if given) so a rerun skips it.
+    ``failed`` names the jobs that failed otherwise than by a missing file or a bad config.
 
     Each guidance (``direct``, ``path``: `dilong_env.guidance`) runs the manifests again; results
     under path guidance are labelled ``<manifest> (path guidance)``. A trained policy runs only
@@ -306,31 +320,128 @@ def run(
     blocks = [(g, manifest_label(name, g), eps) for g in guidances for name, eps in plan]
     per_episode: dict[str, dict[str, list[dict]]] = {label: {} for _, label, _ in blocks}
     pairs = [(g, label, eps, row) for g, label, eps in blocks for row in rows if row.guidance in (None, g)]
-    bar = tqdm(pairs, desc="navigation", unit="row", disable=not progress)
-    for guidance, name, episodes, row in bar:
-        bar.set_postfix_str(f"{name} {row.label}")
-        t0 = time.perf_counter()
-        try:
-            agg, eps = run_row(row, episodes, data_root, seed, mode, checkpoint, guidance)
-        except (FileNotFoundError, ValueError, RuntimeError) as exc:
-            notes.append(f"{name}: {row.label} left out ({exc})")
+    sources = {manifest_label(n, g): n for g in guidances for n, _ in plan}
+    jobs = [row_job(f"{name}: {row.label}", row, sources[name], max_episodes, data_root, seed, mode,
+                    checkpoint, guidance) for guidance, name, _, row in pairs]  # fmt: skip
+    grid = run_grid(jobs, runner, records_dir, progress, desc="navigation")
+    failed = []
+    for (guidance, name, _, row), job in zip(pairs, jobs, strict=True):
+        why = grid.failed.get(job.name)
+        if why is not None:  # FileNotFoundError, ValueError, RuntimeError: as before; others fail the run
+            notes.append(f"{name}: {row.label} left out ({why.message if why.permanent else why})")
+            failed += [] if why.permanent else [job.name]
             tqdm.write(f"note: {notes[-1]}")
             continue
+        done = grid.results[job.name]
+        agg, eps = done["aggregate"], done["episodes"]
         per_episode[name][row.label] = eps
         rec = {"manifest": name, **row.to_dict(), "guidance": guidance, "n_episodes": agg["n_episodes"]}
         for key in METRICS:
             rec[key], rec[f"{key}_ci"] = agg.get(key), agg.get(f"{key}_ci")
-        rec["seconds"] = round(time.perf_counter() - t0, 2)
+        rec["seconds"] = done["seconds"]
         rec["episodes"] = {k: [e.get(k) for e in eps] for k in ("scene", "index", *EPISODE_KEYS)}
         records.append(rec)
         tqdm.write(summary_line(rec))
-    bar.close()
     deltas = [d for _, name, _ in blocks for d in compute_deltas(name, rows, per_episode[name], seed)]
     parts = [f"{n}: {len(eps)} episodes of {', '.join(sorted({e.scene for e in eps}))}" for n, eps in plan]
     data = "; ".join(parts) + f" ({mode} mode, episode i reset with seed {seed} + i)"
     if not plan:
         data = "no manifest ran"
-    return {"records": records, "deltas": deltas, "data": data, "notes": notes}
+    return {"records": records, "deltas": deltas, "data": data, "notes": notes, "failed": failed}
+
+
+#: Errors of a row that are its answer (a missing model, a bad config), noted and not retried.
+LEFT_OUT = ("FileNotFoundError", "ValueError", "RuntimeError")
+
+
+def row_job(
+    name: str,
+    row: Row,
+    manifest: str,
+    max_episodes: int | None,
+    data_root: str | None,
+    seed: int,
+    mode: str,
+    checkpoint: str | None,
+    guidance: str,
+) -> Job:
+    """The grid job of one row on one manifest (`evaluate_row`); its key covers the manifest's,
+    the trained model's and the Di-Long checkpoint's files, so a changed file reruns it."""
+    from agents.evaluation import resolve_manifest
+
+    dilong = None
+    if row.forecast == "dilong":
+        from predictors.dilong.serving import DEFAULT_CHECKPOINT
+
+        dilong = row.checkpoint or checkpoint or DEFAULT_CHECKPOINT
+    files = {"manifest": fingerprint(resolve_manifest(manifest)), "policy": fingerprint(row.path),
+             "checkpoint": fingerprint(dilong)}  # fmt: skip
+    config = {"row": row.to_dict(), "manifest": manifest, "max_episodes": max_episodes,
+              "data_root": data_root, "seed": seed, "mode": mode, "checkpoint": checkpoint,
+              "guidance": guidance, "files": files}  # fmt: skip
+    return Job(name, "benchmarks.navigation:evaluate_row", config, Resources(cpus=1), permanent=LEFT_OUT)
+
+
+def evaluate_row(
+    row: dict[str, Any],
+    manifest: str,
+    max_episodes: int | None,
+    data_root: str | None,
+    seed: int,
+    mode: str = "replay",
+    checkpoint: str | None = None,
+    guidance: str = "direct",
+    files: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """`run_row` of ``row`` (a `Row` dict) on ``manifest``'s (capped) episodes, as a grid job:
+    ``{"aggregate", "episodes", "seconds"}``. ``files`` (fingerprints) only keys the job."""
+    from agents.evaluation import resolve_manifest
+    from dilong_env.episodes import read_manifest
+
+    t0 = time.perf_counter()
+    episodes = cap_episodes(read_manifest(resolve_manifest(manifest)), max_episodes)
+    agg, eps = run_row(Row(**row), episodes, data_root, seed, mode, checkpoint, guidance)
+    return {"aggregate": agg, "episodes": eps, "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def rescore(payload: dict[str, Any], seed: int = 0) -> dict[str, Any]:
+    """The payload with every interval and delta recomputed from its stored per-episode outcomes.
+
+    What `run` keeps of each episode (`EPISODE_KEYS`) is all the tables show, so a results file
+    written with other interval methods can be brought up to date without running an episode.
+    """
+    from agents.evaluation import aggregate
+
+    out = dict(payload)
+    records, per_manifest = [], {}
+    for rec in payload.get("records", []):
+        eps = rec["episodes"]
+        episodes = [{k: eps[k][i] for k in eps} for i in range(len(eps["index"]))]
+        filled = [{k: e.get(k) for k in ("success", "collision", "timeout", "time_to_goal", "path_length",
+                                          "min_distance", "intimate_share", "personal_share", "jerk")}
+                  for e in episodes]  # fmt: skip
+        agg = aggregate(filled, seed=seed)
+        new = dict(rec)
+        for key in ("success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length",
+                    "personal_share"):  # fmt: skip
+            new[key], new[f"{key}_ci"] = agg[key], agg[f"{key}_ci"]
+        records.append(new)
+        per_manifest.setdefault(rec["manifest"], {})[rec["label"]] = episodes
+    deltas = []
+    for d in payload.get("deltas", []):
+        eps = per_manifest.get(d["manifest"], {})
+        if d["a"] not in eps or d["b"] not in eps:
+            continue
+        new = dict(d)
+        for metric in DELTA_METRICS:
+            p = paired_delta(eps[d["a"]], eps[d["b"]], metric, seed=seed)
+            new[metric], new[f"{metric}_ci"], new["n_episodes"] = p["delta"], p["delta_ci"], p["n"]
+        deltas.append(new)
+    out["records"], out["deltas"] = records, deltas
+    note = ("intervals recomputed from the stored per-episode outcomes (`--rescore`): Wilson for rates, "
+            "BCa bootstrap for means, Tango's score interval for paired deltas")  # fmt: skip
+    out["notes"] = [n for n in payload.get("notes", []) if n != note] + [note]
+    return out
 
 
 def manifest_label(name: str, guidance: str) -> str:
@@ -351,7 +462,10 @@ def markdown(payload: dict[str, Any]) -> str:
     for manifest in dict.fromkeys(r["manifest"] for r in records):
         rows = [r for r in records if r["manifest"] == manifest]
         n = rows[0].get("n_episodes")
-        out.append(f"**{manifest}** ({n} episodes; mean [95 % bootstrap CI]; time and path over successes)\n")
+        out.append(
+            f"**{manifest}** ({n} episodes; mean [95 % CI: Wilson for rates, BCa bootstrap for means]; "
+            "time and path over successes)\n"
+        )
         table = [
             [_agent(r), r["forecast"], _ci(r, "success_rate"), _ci(r, "collision_rate"),
              _ci(r, "timeout_rate"), _ci(r, "time_to_goal", "{:.1f}"), _ci(r, "path_length", "{:.1f}"),
@@ -363,7 +477,7 @@ def markdown(payload: dict[str, Any]) -> str:
     deltas = payload.get("deltas", [])
     if deltas:
         out.append("**Value of prediction** (paired per-episode differences a - b on the same episodes; "
-                   "mean [95 % paired bootstrap CI])\n")  # fmt: skip
+                   "mean [95 % paired CI: Tango's score interval])\n")  # fmt: skip
         table = [[d["manifest"], d["comparison"], d["n_episodes"], _ci(d, "success", "{:+.2f}"),
                   _ci(d, "collision", "{:+.2f}")] for d in deltas]  # fmt: skip
         out.append(format_table(["manifest", "a - b", "episodes", "Δ success", "Δ collision"], table,
@@ -434,6 +548,26 @@ def plot_deltas(deltas: list[dict], path: Path) -> None:
     save_figure(fig, path)
 
 
+def _rescore_file(path: Path, out: Path, seed: int) -> int:
+    from predictors.integrity import verify_json
+
+    try:
+        payload = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path} is not a readable results file ({exc})") from None
+    if not isinstance(payload, dict) or payload.get("benchmark") != NAME:
+        raise ValueError(f'{path} is not a navigation benchmark result (no "benchmark": "{NAME}")')
+    payload = rescore(payload, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    plot_rates(payload["records"], out / f"{NAME}_rates.png")
+    plot_deltas(payload["deltas"], out / f"{NAME}_deltas.png")
+    written = write_results(out, NAME, payload, markdown(payload))
+    for d in payload["deltas"]:
+        print(delta_line(d))
+    print(f"navigation: rescored {len(payload['records'])} rows of {path}; wrote {written}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="folder for the files")
@@ -460,9 +594,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--no-progress", "--quiet", dest="no_progress", action="store_true", help="no progress bar"
     )
+    parser.add_argument(
+        "--rescore",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="recompute the intervals of an earlier navigation.json from its per-episode outcomes "
+        "and write the results again (no episode runs)",
+    )
+    add_backend_arguments(parser)
     args = parser.parse_args(argv)
+    if args.rescore is not None:
+        try:
+            return _rescore_file(args.rescore, args.out, args.seed)
+        except ValueError as exc:
+            print(f"navigation: error: {exc}", file=sys.stderr)
+            return 2
     if args.max_episodes is not None and args.max_episodes < 1:
         parser.error("--max-episodes must be at least 1")
+    runner = runner_from_args(parser, args)
     data_root = DataRoot.resolve(args.data_root).config_value
     manifests, max_episodes = args.manifests, args.max_episodes
     rows = planner_rows(args.quick)
@@ -497,7 +647,8 @@ def main(argv: list[str] | None = None) -> int:
         notes.append(f"left out, trained with a guidance not run here: {', '.join(untested)}")
         print(f"note: {notes[-1]}")
     result = run(manifests, rows, data_root, args.seed, max_episodes, args.mode, args.checkpoint,
-                 progress=not args.no_progress, guidances=args.guidance)  # fmt: skip
+                 progress=not args.no_progress, guidances=args.guidance, runner=runner,
+                 records_dir=args.out / "runs" / NAME / "jobs")  # fmt: skip
     for d in result["deltas"]:
         print(delta_line(d))
     rates, deltas = f"{NAME}_rates.png", f"{NAME}_deltas.png"
@@ -520,7 +671,7 @@ def main(argv: list[str] | None = None) -> int:
     path = write_results(args.out, NAME, payload, markdown(payload))
     print(f"navigation: {len(result['records'])} rows in {payload['seconds']} s; wrote {path}, "
           f"{NAME}.md, {rates} and {deltas}")  # fmt: skip
-    return 0
+    return 1 if result["failed"] else 0
 
 
 if __name__ == "__main__":

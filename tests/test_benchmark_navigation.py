@@ -20,10 +20,12 @@ def episodes(successes: list[int], collisions: list[int], scene: str = "syntheti
     ]
 
 
-def test_identical_rows_give_zero_delta_with_zero_interval() -> None:
-    a = episodes([1, 0, 1, 1], [0, 1, 0, 0])
+def test_identical_rows_give_zero_delta_with_an_honest_interval() -> None:
+    a = episodes([1, 0, 1, 1] * 4, [0, 1, 0, 0] * 4)
     d = paired_delta(a, [dict(r) for r in a], "success")
-    assert d == {"delta": 0.0, "delta_ci": [0.0, 0.0], "n": 4}
+    # 16 agreeing pairs do not prove the rates equal: Tango's interval keeps z^2 / (n + z^2) a side
+    assert d["delta"] == 0.0 and d["n"] == 16
+    assert d["delta_ci"] == pytest.approx([-0.1936, 0.1936], abs=1e-3)
 
 
 def test_paired_delta_known_answer() -> None:
@@ -32,11 +34,19 @@ def test_paired_delta_known_answer() -> None:
     s = paired_delta(a, b, "success", n_boot=500, seed=1)
     c = paired_delta(a, b, "collision", n_boot=500, seed=1)
     assert s["delta"] == pytest.approx(0.5) and c["delta"] == pytest.approx(-0.5)
-    assert s["delta_ci"][0] <= 0.5 <= s["delta_ci"][1] and 0.0 <= s["delta_ci"][0] and s["delta_ci"][1] <= 1.0
-    assert c["delta_ci"][0] <= -0.5 <= c["delta_ci"][1]
-    # a constant paired difference has no spread, whatever the rates themselves are
-    shifted = paired_delta(episodes([1, 1, 1], [0, 0, 0]), episodes([0, 0, 0], [0, 0, 0]), "success")
-    assert shifted["delta"] == 1.0 and shifted["delta_ci"] == [1.0, 1.0]
+    # two discordant pairs in four episodes do not exclude no difference
+    assert s["delta_ci"][0] < 0.0 < 0.5 < s["delta_ci"][1] <= 1.0
+    assert -1.0 <= c["delta_ci"][0] < -0.5 < 0.0 < c["delta_ci"][1]
+    # three wins of three are no evidence yet (McNemar's p is 0.08); eight of eight are
+    three = paired_delta(episodes([1] * 3, [0] * 3), episodes([0] * 3, [0] * 3), "success")
+    assert three["delta"] == 1.0 and three["delta_ci"][0] < 0.0 and three["delta_ci"][1] == 1.0
+    eight = paired_delta(episodes([1] * 8, [0] * 8), episodes([0] * 8, [0] * 8), "success")
+    assert 0.0 < eight["delta_ci"][0] < 0.8 and eight["delta_ci"][1] == 1.0
+    # a continuous metric's paired differences get a bootstrap interval of their mean
+    times = [dict(r, time=10.0 + i) for i, r in enumerate(a)]
+    slower = [dict(r, time=12.0 + i) for i, r in enumerate(a)]
+    t = paired_delta(slower, times, "time")
+    assert t["delta"] == pytest.approx(2.0) and t["delta_ci"] == [2.0, 2.0]
 
 
 def test_paired_delta_matches_episodes_not_positions() -> None:
