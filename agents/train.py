@@ -49,6 +49,7 @@ from dilong_env.episodes import Episode, read_manifest, write_manifest
 from predictors.atomic import atomic_path, atomic_write_json
 from predictors.data import catalog
 from predictors.data.root import DataRoot
+from predictors.integrity import write_sidecar
 
 log = logging.getLogger(__name__)
 
@@ -217,9 +218,11 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
                 venv.close()
     with atomic_path(out / "model.zip", suffix=".zip") as tmp:
         model.save(tmp)
+    write_sidecar(out / "model.zip")  # model.zip.sha256: checked whenever the policy is loaded
     if isinstance(env, VecNormalize):
         with atomic_path(out / NORMALIZATION_FILE) as tmp:
             env.save(str(tmp))
+        write_sidecar(out / NORMALIZATION_FILE)
     eval_seconds = evaluator.eval_seconds if evaluator is not None else 0.0
     steps = int(model.num_timesteps)
     atomic_write_json(

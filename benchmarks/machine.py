@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
+from predictors.integrity import sign_json
 
 
 def _cpu_model() -> str:
@@ -82,10 +83,13 @@ def peak_rss_mb(pid: int | None = None) -> float | None:
 
 
 def write_results(out: Path, name: str, payload: dict[str, Any], markdown: str) -> Path:
-    """Write ``out/<name>.json`` and ``out/<name>.md`` atomically; returns the JSON path."""
+    """Write ``out/<name>.json`` (signed, `predictors.integrity`) and ``out/<name>.md`` atomically.
+
+    Returns the JSON path. The README renderer verifies the signature before it trusts a number.
+    """
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
-    atomic_write_json(path, payload)
+    atomic_write_json(path, sign_json(payload))
     atomic_write_text(out / f"{name}.md", markdown)
     return path
 

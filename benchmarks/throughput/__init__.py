@@ -12,6 +12,9 @@ Phases (``--only`` picks a subset; all by default):
   cv-sampled at the same count.
 - **training**: windows/s of the ``cpu`` Di-Long preset (loss + backward + Adam step, batch 16,
   x8 augmentation) at 1 torch thread and at all cores, relative to 1 thread.
+- **learn**: PPO ``learn()`` env steps/s with cv forecasts (rollouts and updates, 2048 steps a
+  rollout): one env, 16 envs stepped in this process, 16 envs over one worker process a core
+  (`agents.vec_env`), relative to one env.
 
 Peak memory: max RSS of this process after each phase (``memory_by_phase_mb``) and of the largest
 SubprocVecEnv worker. Every target is in `TARGETS`.
@@ -46,7 +49,7 @@ from predictors.data.root import DataRoot
 __all__ = ["NAME", "PHASES", "TARGETS", "Budget", "Target", "main", "markdown", "plot", "targets"]
 
 NAME = "throughput"
-PHASES = ("env", "vec_env", "latency", "training")
+PHASES = ("env", "vec_env", "latency", "training", "learn")
 SAMPLES = 20  # forecast samples per agent (the env's forecast.samples)
 HORIZON_S = 30  # long-term protocol: 30 steps at 1 fps
 #: (case, predictor, cached) of the single-process env runs; the first is every case's baseline.
@@ -82,6 +85,9 @@ TARGETS: dict[str, dict[Any, Target]] = {
         "cv online": Target(">=", 2000.0, "steps/s"),
         "cv cached": Target(">=", 3000.0, "steps/s"),
     },
+    "learn": {
+        "16 envs, worker processes": Target(">=", 1000.0, "steps/s"),  # PPO, one worker a core
+    },
     "latency": {
         ("dilong", 20): Target("<=", 50.0, "ms"),  # the served student, cpu preset, 20 pedestrians
         ("cv-sampled", 200): Target("<=", 5.0, "ms"),  # the env forecasts every agent every step
@@ -106,6 +112,7 @@ class Budget:
     dilong_repeats: int = 10
     warmup_calls: int = 3
     train_batches: int = 8
+    learn_rollouts: int = 4
 
     @classmethod
     def quick(cls) -> Budget:
@@ -123,6 +130,7 @@ class Budget:
             dilong_repeats=1,
             warmup_calls=1,
             train_batches=2,
+            learn_rollouts=1,
         )
 
 
@@ -327,6 +335,38 @@ def run_training(source: str, data_root: str | None, budget: Budget, threads: li
     }
 
 
+def run_learn(
+    scene: str, data_root: str | None, cache_dir: str, budget: Budget, cores: int, say, bar
+) -> dict:
+    """PPO learn() steps/s: 1 env, 16 envs in one process, 16 envs over ``cores`` workers; vs 1 env."""
+    from benchmarks.throughput.learn import learn_throughput
+
+    config = env_config(scene, data_root, "cv", True, cache_dir)
+    workers = max(2, min(cores, 16))
+    cases = []
+    for label, n_envs, n_workers in (
+        ("1 env", 1, 1),
+        ("16 envs, 1 process", 16, 1),
+        ("16 envs, worker processes", 16, workers),
+    ):
+        bar.set_postfix_str(f"learn {label}")
+        r = learn_throughput(
+            config, n_envs, n_workers, budget.learn_rollouts, max(1, cores), budget.vec_start_method
+        )
+        base = cases[0]["steps_per_s"] if cases else r["steps_per_s"]
+        target = TARGETS["learn"].get(label)
+        entry = {"case": label, **r, "ratio": r["steps_per_s"] / base}
+        if target is not None:
+            entry["target"] = target.check(r["steps_per_s"])
+        cases.append(entry)
+        say(
+            f"learn {label:20s} {r['steps_per_s']:7.0f} steps/s  ({entry['ratio']:.2f}x 1 env), "
+            f"{100 * r['collect_share']:.0f} % of it collecting rollouts"
+        )
+        bar.update()
+    return {"config": "cv cached", "scene": scene, "baseline": "1 env", "cases": cases}
+
+
 def _training_line(e: dict, base_threads: int, windows: int) -> str:
     return (
         f"training cpu preset, {e['threads']} thread(s) {e['windows_per_s']:7.1f} windows/s  "
@@ -403,6 +443,7 @@ def main(argv: list[str] | None = None) -> int:
         "vec_env": len(vec_counts),
         "latency": len(LATENCY_PREDICTORS),
         "training": len(train_threads),
+        "learn": 3,
     }
     if real:
         data = (
@@ -451,6 +492,9 @@ def main(argv: list[str] | None = None) -> int:
             if "training" in phases:
                 payload["training"] = run_training(source, root, budget, train_threads, say, bar)
                 done("training")
+            if "learn" in phases:
+                payload["learn"] = run_learn(scene, root, cache_dir, budget, cores, say, bar)
+                done("learn")
     finally:
         torch.set_num_threads(threads_before)
     vec = payload.get("vec_env", {}).get("cases", [])

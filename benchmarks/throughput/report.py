@@ -24,6 +24,10 @@ def targets(payload: dict) -> list[dict]:
     for e in payload.get("env", {}).get("cases", []):
         if "target" in e:
             out.append({"what": f"env steps/s, {e['case']}", "measured": e["steps_per_s"], **e["target"]})
+    for e in payload.get("learn", {}).get("cases", []):
+        if "target" in e:
+            what = f"PPO learn() steps/s, {e['case']} ({e['workers']})"
+            out.append({"what": what, "measured": e["steps_per_s"], **e["target"]})
     for e in payload.get("latency", {}).get("rows", []):
         if "target" in e:
             what = f"{e['predictor']} latency, {e['agents']} agents"
@@ -126,6 +130,25 @@ def markdown(payload: dict) -> str:
             "of it batch building (ms)",
             "s/epoch (estimate)",
         ]
+        out += [format_table(headers, rows, markdown=True), ""]
+    learn = payload.get("learn") or {}
+    if learn.get("cases"):
+        out.append(
+            f"**PPO learn()** env steps/s, {learn.get('config')} forecasts, scene `{learn.get('scene')}` "
+            f"(rollouts and updates; ratio vs {learn.get('baseline')})\n"
+        )
+        rows = [
+            [
+                e["case"],
+                e["workers"],
+                round(e["steps_per_s"]),
+                ratio_text(e.get("ratio")),
+                f"{100 * e['collect_share']:.0f} %",
+                e["torch_threads"],
+            ]
+            for e in learn["cases"]
+        ]
+        headers = ["case", "processes", "steps/s", "vs 1 env", "collecting rollouts", "torch threads"]
         out += [format_table(headers, rows, markdown=True), ""]
     if payload.get("peak_rss_mb") is not None:
         phases = payload.get("memory_by_phase_mb") or {}
