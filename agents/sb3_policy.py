@@ -43,12 +43,46 @@ def _model_path(path: str | Path) -> Path:
 
 
 def _run_config(model_path: Path) -> dict[str, Any] | None:
-    """train_config.json of a model's run (its folder, or the parent for best/ and checkpoints/)."""
+    """train_config.json of a model's run (its folder, or the parent for best/ and checkpoints/).
+
+    A file that is not a run's config (damaged, another shape, an unknown algorithm) is refused
+    with one sentence naming it: its settings decide how the model is loaded and evaluated.
+    """
     for folder in (model_path.parent, model_path.parent.parent):
         candidate = folder / "train_config.json"
         if candidate.is_file():
-            return json.loads(candidate.read_text())
+            return _checked_run_config(candidate)
     return None
+
+
+def _checked_run_config(path: Path) -> dict[str, Any]:
+    try:
+        run = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, OSError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(
+            f"{path} is not readable JSON ({reason}); it should be the run's saved config"
+        ) from None
+    config = run.get("config") if isinstance(run, dict) else None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} holds no 'config' object: it is not the train_config.json of a run")
+    algo = config.get("algo")
+    if algo not in ALGOS:
+        raise ValueError(f"{path}: config.algo is {algo!r}, expected one of {sorted(ALGOS)}")
+    for key, kind in (("forecast", str), ("env_config", dict), ("residual_scale", (int, float))):
+        if (
+            key in config
+            and not isinstance(config[key], kind)
+            and not (key == "residual" and config[key] is None)
+        ):
+            raise ValueError(f"{path}: config.{key} is {config[key]!r}, of the wrong type")
+    residual = config.get("residual")
+    if residual is not None and not isinstance(residual, str):
+        raise ValueError(f"{path}: config.residual is {residual!r}, expected a planner name or null")
+    keys = config.get("normalize_obs_keys", [])
+    if not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
+        raise ValueError(f"{path}: config.normalize_obs_keys is {keys!r}, expected a list of key names")
+    return run
 
 
 def _algo_of(model_path: Path) -> str:
@@ -77,13 +111,29 @@ def trained_env_overrides(path: str | Path) -> dict[str, Any]:
 def load_policy(path: str | Path, device: str = "auto") -> BaseAlgorithm:
     """Load a trained model from a run folder or a .zip (the algorithm is read from the run)."""
     model_path = _model_path(path)
-    verify_sidecar(model_path, required=False)
+    verify_sidecar(model_path, required=False)  # a model from elsewhere has none; zip CRCs still apply
+    algo = _algo_of_or_refuse(model_path)
     try:
-        return ALGOS[_algo_of(model_path)].load(model_path, device=device)
-    except (zipfile.BadZipFile, KeyError, EOFError, pickle.UnpicklingError, json.JSONDecodeError) as exc:
+        return ALGOS[algo].load(model_path, device=device)
+    except (
+        Exception
+    ) as exc:  # SB3 and torch raise many types for a damaged zip (AssertionError, OSError, ...)
+        reason = str(exc).splitlines()[0] if str(exc) else ""
         raise ValueError(
-            f"{model_path} is not a readable SB3 model ({type(exc).__name__}: {exc}); expected the model.zip "
-            "of a `dilong agent train` run"
+            f"{model_path} is not a readable SB3 model ({type(exc).__name__}: {reason}); expected the "
+            "model.zip of a `dilong agent train` run"
+        ) from None
+
+
+def _algo_of_or_refuse(model_path: Path) -> str:
+    try:
+        return _algo_of(model_path)
+    except ValueError:
+        raise
+    except Exception as exc:  # a damaged zip without a run config beside it
+        reason = str(exc).splitlines()[0] if str(exc) else ""
+        raise ValueError(
+            f"{model_path} is not a readable SB3 model ({type(exc).__name__}: {reason})"
         ) from None
 
 
@@ -111,12 +161,14 @@ def load_normalization(model_path: str | Path, model: BaseAlgorithm, run: dict |
             f"{path} is missing: the run normalised observations {keys}, so its policy cannot act without "
             "the statistics saved beside the model"
         )
-    verify_sidecar(path, required=False)
+    # required: the statistics are a pickle, where one flipped bit is a silently different number;
+    # every run that normalises writes vecnormalize.pkl.sha256 beside it
+    verify_sidecar(path, required=True)
     try:
         with open(path, "rb") as fh:
             stats = pickle.load(fh)
     except Exception as exc:  # pickle raises many types for a damaged file
-        reason = f"{type(exc).__name__}: {exc}"
+        reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         raise ValueError(f"{path} is not readable VecNormalize statistics ({reason})") from None
     if not isinstance(stats, VecNormalize):
         raise ValueError(f"{path} holds a {type(stats).__name__}, not VecNormalize statistics")

@@ -1302,15 +1302,15 @@ class _PolicyKind(FileKind):
             _PolicyKind._run = train(config, progress=False)
         return _PolicyKind._run
 
-    #: False: the run's .sha256 sidecars are removed, as in runs trained before training wrote them
+    #: False: model.zip's .sha256 sidecar is removed, as for a model trained elsewhere (the
+    #: statistics keep theirs: unsigned ones are refused, so they have no kind of their own)
     signed = True
 
     def build(self) -> Path:
         run = self.trained_run(self.root.parent)
         shutil.copytree(run, self.root, dirs_exist_ok=True)
         if not self.signed:
-            for side in self.root.glob("*.sha256"):
-                side.unlink()
+            (self.root / "model.zip.sha256").unlink()
         return self.root / self.file
 
     def call(self) -> tuple[str, Any]:
@@ -1367,13 +1367,6 @@ class PolicyModelUnsigned(PolicyModel):
     signed = False
 
 
-class PolicyStatsUnsigned(PolicyStats):
-    """vecnormalize.pkl without its sidecar: nothing guards the pickle's numbers."""
-
-    name = "policy_stats_unsigned"
-    signed = False
-
-
 class PolicyConfig(_PolicyKind):
     """The run's train_config.json: no checksum, so a still-valid edited value may load (as raw data)."""
 
@@ -1420,7 +1413,6 @@ KINDS: dict[str, type[FileKind]] = {
         PolicySidecar,
         PolicyConfig,
         PolicyModelUnsigned,
-        PolicyStatsUnsigned,
     )
 }
 

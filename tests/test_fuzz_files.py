@@ -48,7 +48,6 @@ TRIALS = {
     "policy_sidecar": 30,
     "policy_config": 40,
     "policy_model_unsigned": 40,
-    "policy_stats_unsigned": 15,
 }
 #: Failures the loops may meet, by kind: each is a bug reproduced by the xfail test named beside it.
 KNOWN: dict[str, list[tuple[str, str]]] = {
@@ -73,24 +72,6 @@ KNOWN: dict[str, list[tuple[str, str]]] = {
     "window_cache": [(r"header delete digests/\w+ -> KeyError", "test_bug_cache_header_missing_an_array")],
     "checkpoint": [  # any failure of a checkpoint re-saved with a wrong-typed, missing or extra config value
         (r"re-saved with checksums -> ", "test_bug_checkpoint_config_errors"),
-    ],
-    "policy_model_unsigned": [
-        (
-            r"AssertionError: No data found|OSError|EOFError|TypeError|RuntimeError|UnicodeDecodeError",
-            "test_bug_unsigned_model_zip_tracebacks",
-        ),
-        (r"does not name model\.zip|a message of \d+ lines", "test_bug_unsigned_model_zip_tracebacks"),
-    ],
-    "policy_stats_unsigned": [
-        (
-            r"silently different result|RecursionError|AttributeError|a message of \d+ lines",
-            "test_bug_unsigned_vecnormalize",
-        ),
-    ],
-    "policy_config": [
-        (r"does not name train_config\.json", "test_bug_damaged_train_config"),
-        (r"TypeError|AttributeError|KeyError|ValueError|IndexError", "test_bug_damaged_train_config"),
-        (r"accepted with an impossible result|then using it raised", "test_bug_damaged_train_config"),
     ],
 }
 
@@ -494,7 +475,7 @@ def _run_copy(policy_run: Path, tmp_path: Path) -> Path:
 
 
 def _unsigned(run: Path) -> Path:
-    """The run as one trained before training wrote .sha256 sidecars (which the loader still accepts)."""
+    """The run without its .sha256 sidecars (a model.zip from elsewhere has none; statistics must)."""
     for side in run.glob("*.sha256"):
         side.unlink()
     return run
@@ -512,14 +493,8 @@ def test_signed_policy_files_refuse_any_changed_byte(policy_run: Path, tmp_path:
             resolve_policy(str(run))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="agents/sb3_policy.py:83 (load_policy) catches BadZipFile, KeyError, EOFError, UnpicklingError "
-    "and JSONDecodeError only: a model.zip without a sidecar cut after an inner torch zip raises SB3's "
-    "AssertionError 'No data found in the saved file', one missing a byte OSError [Errno 22] (tracebacks)",
-)
 @pytest.mark.parametrize("cut", ["truncate", "delete-byte"])
-def test_bug_unsigned_model_zip_tracebacks(policy_run: Path, tmp_path: Path, cut: str) -> None:
+def test_unsigned_damaged_model_zip_is_one_sentence(policy_run: Path, tmp_path: Path, cut: str) -> None:
     from agents.policies import resolve_policy
 
     run = _unsigned(_run_copy(policy_run, tmp_path))
@@ -534,46 +509,23 @@ def test_bug_unsigned_model_zip_tracebacks(policy_run: Path, tmp_path: Path, cut
         resolve_policy(str(run))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="agents/sb3_policy.py:114 checks vecnormalize.pkl only when a sidecar exists (runs trained before "
-    "agents/train.py wrote one have none): one flipped bit in the statistics (mean -8.4 -> -552975) is then "
-    "used silently, and a foreign pickle gives a two-line message (sb3_policy.py:120)",
-)
-@pytest.mark.parametrize("damage", ["bit-flip", "persistent-id"])
-def test_bug_unsigned_vecnormalize(policy_run: Path, tmp_path: Path, damage: str) -> None:
+def test_statistics_without_their_checksum_are_refused(policy_run: Path, tmp_path: Path) -> None:
+    # a flipped bit in a pickle is a silently different number (mean -8.4 -> -552975), so the
+    # statistics are only used with the sidecar every normalising run writes
     from agents.policies import resolve_policy
 
     run = _unsigned(_run_copy(policy_run, tmp_path))
-    good = resolve_policy(str(run)).normalization.obs_rms["robot"].mean
-    data = bytearray((run / "vecnormalize.pkl").read_bytes())
-    if damage == "bit-flip":
-        at = bytes(data).find(good.tobytes())
-        assert at > 0
-        data[at + 7] ^= 0x01  # the exponent of the first mean
-    else:
-        data = bytearray(b"Pabc\n.")
-    (run / "vecnormalize.pkl").write_bytes(bytes(data))
-    try:
-        again = resolve_policy(str(run)).normalization.obs_rms["robot"].mean
-    except ValueError as exc:
-        assert "vecnormalize.pkl" in str(exc) and "\n" not in str(exc), str(exc)
-        return
-    np.testing.assert_array_equal(again, good)
+    with pytest.raises(ValueError, match=r"vecnormalize\.pkl has no checksum file") as exc:
+        resolve_policy(str(run))
+    assert "\n" not in str(exc.value)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="agents/sb3_policy.py:50 (_run_config) json.loads(read_text()) of train_config.json: a damaged "
-    "one gives JSONDecodeError / UnicodeDecodeError messages that do not name the file, a list or a "
-    "wrong-typed 'config' a TypeError traceback, and algo 'dqn' blames model.zip",
-)
 @pytest.mark.parametrize(
     "text",
     ["", '{"config": ', "[]", '{"config": "ppo"}', '{"config": {"algo": "dqn"}}'],
     ids=["empty", "truncated", "list", "config-string", "unknown-algo"],
 )
-def test_bug_damaged_train_config(policy_run: Path, tmp_path: Path, text: str) -> None:
+def test_damaged_train_config_is_one_sentence_naming_it(policy_run: Path, tmp_path: Path, text: str) -> None:
     from agents.policies import resolve_policy
 
     run = _run_copy(policy_run, tmp_path)
