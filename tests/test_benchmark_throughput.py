@@ -27,6 +27,8 @@ def _check_verdicts(doc: dict) -> None:
     """Every ``target`` entry is TARGETS' and its verdict follows from the measured figure."""
     measured = [(bench.TARGETS["env"][e["case"]], e["steps_per_s"], e["target"])
                 for e in doc.get("env", {}).get("cases", []) if "target" in e]  # fmt: skip
+    measured += [(bench.TARGETS["learn"][e["case"]], e["steps_per_s"], e["target"])
+                 for e in doc.get("learn", {}).get("cases", []) if "target" in e]  # fmt: skip
     measured += [(bench.TARGETS["latency"][(r["predictor"], r["agents"])], r["median_ms"], r["target"])
                  for r in doc.get("latency", {}).get("rows", []) if "target" in r]  # fmt: skip
     for target, value, entry in measured:
@@ -71,6 +73,14 @@ def test_quick_run_writes_every_phase_json_markdown_and_pngs(tmp_path: Path, cac
     train = doc["training"]["cases"]
     assert train and all(_positive(e["windows_per_s"]) for e in train)
     assert all(e["ratio"] == pytest.approx(e["windows_per_s"] / train[0]["windows_per_s"]) for e in train)
+
+    learn = doc["learn"]["cases"]
+    assert [(e["case"], e["envs"]) for e in learn] == [
+        ("1 env", 1), ("16 envs, 1 process", 16), ("16 envs, worker processes", 16)
+    ]  # fmt: skip
+    assert learn[2]["workers"] >= 2 and all(0.0 < e["collect_share"] <= 1.0 for e in learn)
+    assert all(e["ratio"] == pytest.approx(e["steps_per_s"] / learn[0]["steps_per_s"]) for e in learn)
+    assert set(bench.TARGETS["learn"]) == {e["case"] for e in learn if "target" in e}
     _check_verdicts(doc)
 
     assert doc["plots"] == ["throughput_env.png", "throughput_latency.png"]
@@ -112,7 +122,7 @@ def test_an_unknown_phase_is_an_error(capsys) -> None:
 
 
 def test_targets_are_defined_once_and_checked_both_ways() -> None:
-    assert set(bench.TARGETS) == {"env", "latency"}
+    assert set(bench.TARGETS) == {"env", "latency", "learn"}
     at_least = bench.TARGETS["env"]["cv cached"]
     assert (at_least.op, at_least.value, at_least.unit) == (">=", 3000.0, "steps/s")
     assert at_least.check(3000.0)["met"] is True and at_least.check(2999.0)["met"] is False

@@ -51,25 +51,7 @@ TRIALS = {
 }
 #: Failures the loops may meet, by kind: each is a bug reproduced by the xfail test named beside it.
 KNOWN: dict[str, list[tuple[str, str]]] = {
-    "annotations": [
-        (r"= '(1_000|１２)' -> a message that does not name the line", "test_bug_off_by_one_row"),
-        (
-            r"does not name the line: .*: track \d+ (changes label|has two rows)",
-            "test_bug_track_errors_name_no_line",
-        ),
-    ],
-    "scales": [(r"exit 2 with stderr .*not valid YAML", "test_bug_yaml_error_is_several_lines")],
-    "longterm_csv": [
-        (r"sceneId = .* -> a message that does not name the line", "test_bug_unknown_scene_id_names_no_line"),
-        (r"= '-?1e308' -> accepted with an impossible result", "test_bug_huge_coordinate_gives_inf"),
-    ],
-    "trajnet_txt": [
-        (r"= '(1_000|１２)' -> a message that does not name the line", "test_bug_off_by_one_row"),
-        (r"= '-?1e308' -> accepted with an impossible result", "test_bug_huge_coordinate_gives_inf"),
-    ],
-    "eth_ucy": [(r"OverflowError", "test_bug_eth_ucy_huge_coordinate_overflows")],
     "manifest": [(r"checksum key renamed", "test_bug_manifest_with_damaged_checksum_key_is_read")],
-    "window_cache": [(r"header delete digests/\w+ -> KeyError", "test_bug_cache_header_missing_an_array")],
     "checkpoint": [  # any failure of a checkpoint re-saved with a wrong-typed, missing or extra config value
         (r"re-saved with checksums -> ", "test_bug_checkpoint_config_errors"),
     ],
@@ -245,14 +227,7 @@ def _summary(root: Path, dataset: str, capsys: pytest.CaptureFixture[str]) -> tu
     return status, capsys.readouterr().err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/sdd.py:86 (load_scales) puts PyYAML's multi-line message into the error: "
-    "`dilong data summary` prints a 5-line 'not valid YAML: while scanning ...' instead of one sentence",
-)
-def test_bug_yaml_error_is_several_lines(
-    data_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_yaml_error_is_one_line(data_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root = tmp_path / "root"
     fuzz._sdd_root(data_root, root)
     with open(root / "sdd" / "estimated_scales.yaml", "ab") as fh:
@@ -262,14 +237,8 @@ def test_bug_yaml_error_is_several_lines(
     assert err.count("\n") == 1, err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/sdd.py:262 and sdd_processed.py:207 look for the bad line with int() / float(), "
-    "which accept '1_000' and Unicode digits that numpy refuses, so the error falls back to numpy's 0-based "
-    "'row 3074' for file line 3075, and names no line",
-)
 @pytest.mark.parametrize("which", ["annotations", "trajnet"])
-def test_bug_off_by_one_row(
+def test_bad_number_names_its_own_line(
     data_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], which: str
 ) -> None:
     if which == "annotations":
@@ -285,13 +254,8 @@ def test_bug_off_by_one_row(
     assert "line 10" in err, err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/sdd.py:296 and :300 (tracks_from_annotations): 'track 4 changes label' and "
-    "'track 3 has two rows for frame 568' name the track but not the line of annotations.txt",
-)
 @pytest.mark.parametrize("change", ["label", "duplicate-frame"])
-def test_bug_track_errors_name_no_line(
+def test_track_errors_name_their_lines(
     data_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], change: str
 ) -> None:
     root = tmp_path / "root"
@@ -306,12 +270,7 @@ def test_bug_track_errors_name_no_line(
     assert "line 5" in err or "line 4" in err, err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/sdd_processed.py:218 (_scene_scales): an unknown sceneId in the long-term CSV is "
-    "a DataNotFoundError listing every H_SDD key, naming neither the line nor the field",
-)
-def test_bug_unknown_scene_id_names_no_line(data_root: Path, tmp_path: Path) -> None:
+def test_unknown_scene_id_names_its_line(data_root: Path, tmp_path: Path) -> None:
     from predictors.data import sdd, sdd_processed
     from predictors.data.errors import DataFormatError
     from predictors.data.windows import WindowConfig
@@ -325,13 +284,7 @@ def test_bug_unknown_scene_id_names_no_line(data_root: Path, tmp_path: Path) -> 
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/windows.py:341 (gather_neighbours) casts neighbour positions to float32: a "
-    "coordinate above 3.4e38 m, which sdd_processed.py:264 accepts as finite, becomes inf in the windows "
-    "(x = 1e308 in a TrajNet or Y-Net file: silently wrong numbers)",
-)
-def test_bug_huge_coordinate_gives_inf(data_root: Path, tmp_path: Path) -> None:
+def test_huge_coordinate_is_refused(data_root: Path, tmp_path: Path) -> None:
     from predictors.data import sdd_processed
     from predictors.data.errors import DataFormatError
 
@@ -347,24 +300,13 @@ def test_bug_huge_coordinate_gives_inf(data_root: Path, tmp_path: Path) -> None:
             assert np.isfinite(arr).all(), f"{name} holds inf or NaN"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="`dilong data summary --dataset eth-ucy` refuses the undamaged real data: "
-    "predictors/data/summary.py:22 counts 1 fps long-term windows, and windows.py:65 cannot resample "
-    "ETH/UCY's 2.5 fps to 1 fps",
-)
-def test_bug_eth_ucy_summary_of_undamaged_data(data_root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eth_ucy_summary_of_undamaged_data(data_root: Path, capsys: pytest.CaptureFixture[str]) -> None:
     status, err = _summary(data_root, "eth-ucy", capsys)
     assert status == 0, err
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/eth_ucy.py:100: a coordinate of 1e308 m overflows the canvas size, "
-    "OverflowError: cannot convert float infinity to integer (a traceback)",
-)
-def test_bug_eth_ucy_huge_coordinate_overflows(data_root: Path, tmp_path: Path) -> None:
+def test_eth_ucy_huge_coordinate_is_refused(data_root: Path, tmp_path: Path) -> None:
     from predictors.data import eth_ucy
     from predictors.data.errors import DataError
 
@@ -396,13 +338,7 @@ def test_bug_manifest_with_damaged_checksum_key_is_read(manifest: fuzz.Manifest)
         manifest.target.write_bytes(manifest.original)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/data/cache.py:112 loads the arrays its header lists: an entry whose header lost one "
-    "(a valid zip) is returned without it, and catalog.load_scene_windows fails with KeyError 'fut' "
-    "instead of rebuilding the entry",
-)
-def test_bug_cache_header_missing_an_array(workdir: Path) -> None:
+def test_cache_header_missing_an_array_is_rebuilt(workdir: Path) -> None:
     kind = fuzz.WindowCache(workdir, None)
     kind.prepare()
     with np.load(io.BytesIO(kind.original), allow_pickle=False) as npz:

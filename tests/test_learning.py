@@ -76,7 +76,8 @@ def test_normalised_run_reloads_with_identical_actions(tmp_path: Path) -> None:
 def test_statistics_of_another_run_are_refused(tmp_path: Path) -> None:
     robot, _ = _tiny_run(tmp_path / "a", 256, normalize_obs_keys=["robot"])
     rays, _ = _tiny_run(tmp_path / "b", 256, normalize_obs_keys=["robot", "obstacles"])
-    shutil.copy(robot / NORMALIZATION_FILE, rays / NORMALIZATION_FILE)
+    for name in (NORMALIZATION_FILE, NORMALIZATION_FILE + ".sha256"):  # intact, but of another run
+        shutil.copy(robot / name, rays / name)
     with pytest.raises(ValueError, match="saved for other observations"):
         SB3Policy.from_path(rays)
 

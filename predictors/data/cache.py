@@ -109,6 +109,14 @@ class ArrayCache:
             header = json.loads(bytes(npz["__header__"]).decode())
             if not isinstance(header, dict) or not isinstance(header.get("digests"), dict):
                 raise CorruptCacheError(f"{path}: header is not a mapping with 'digests'")
+            stored = set(npz.files) - {"__header__"}
+            if set(header["digests"]) != stored:
+                lost = sorted(stored - set(header["digests"]))
+                extra = sorted(set(header["digests"]) - stored)
+                raise CorruptCacheError(
+                    f"{path}: header lists arrays {sorted(header['digests'])}, not the stored ones "
+                    f"(unlisted: {lost}, absent: {extra})"
+                )
             arrays = {name: npz[name] for name in header["digests"]}
         if header.get("format") != CACHE_FORMAT or header.get("key") != key:
             raise CorruptCacheError(

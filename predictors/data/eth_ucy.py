@@ -28,6 +28,7 @@ import numpy as np
 
 from predictors.data.errors import DataFormatError, DataNotFoundError, read_text
 from predictors.data.scene import PEDESTRIAN, Scene, Track
+from predictors.data.windows import MAX_COORDINATE_M
 
 SGAN_FOLDER = "sgan_format_socialimplicit"
 ETH_UCY_FPS = 2.5
@@ -159,6 +160,13 @@ def _read_rows(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             )
         if frame < 0:
             raise DataFormatError(path, f"frame {frame:g} is negative", line=line_no, expected=_EXPECTED)
+        if max(abs(x), abs(y)) > MAX_COORDINATE_M:  # 1e308 would overflow the canvas size
+            raise DataFormatError(
+                path,
+                f"coordinate ({x:g}, {y:g}) m is beyond ±{MAX_COORDINATE_M:g} m",
+                line=line_no,
+                expected=_EXPECTED,
+            )
         if frame >= _INT_LIMIT or abs(pid) >= _INT_LIMIT:
             raise DataFormatError(
                 path, f"frame {frame:g} / ped_id {pid:g} is out of range", line=line_no, expected=_EXPECTED

@@ -34,6 +34,8 @@ ANNOTATION_FORMAT = (
 )
 _INT_LIMIT = 2**53  # integers above this are not exact in float64 (the fast parser's type)
 _LABEL_RE = re.compile(rb'"([^"\n]*)"[ \t\r]*$', re.MULTILINE)
+#: An integer as numpy's parser reads one (Python's int() also takes '1_000' and non-ASCII digits).
+_INT_RE = re.compile(r"[+-]?[0-9]+", re.ASCII)
 
 
 def video_key(video_id: str) -> str:
@@ -83,8 +85,27 @@ def load_scales(root: Path) -> dict[str, float]:
     try:
         raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise DataFormatError(path, f"not valid YAML: {exc}") from None
+        message, line = _yaml_error(text, exc)
+        raise DataFormatError(path, f"not valid YAML: {message}", line=line, expected=SCALES_FORMAT) from None
     return parse_scales(path, text, raw)
+
+
+def _yaml_error(text: str, exc: yaml.YAMLError) -> tuple[str, int | None]:
+    """One sentence for a PyYAML error (whose own message spans several lines) and its 1-based line."""
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark or exc.context_mark
+        parts = [p for p in (exc.problem, exc.context) if p]
+        message = ", ".join(parts) if parts else type(exc).__name__
+        if mark is not None:
+            message += f" at column {mark.column + 1}"
+        line = None if mark is None else mark.line + 1
+    elif isinstance(exc, yaml.reader.ReaderError):
+        char = exc.character if isinstance(exc.character, int) else ord(exc.character[:1] or "\0")
+        message = f"unacceptable character #x{char:04x} ({exc.reason})"
+        line = text.count("\n", 0, exc.position) + 1
+    else:
+        message, line = str(exc), None
+    return " ".join(message.split()), line
 
 
 def parse_scales(path: Path, text: str, raw: object) -> dict[str, float]:
@@ -243,6 +264,14 @@ def _data_line_number(data: bytes, row: int) -> int:
     return n
 
 
+def _file_line(path: Path, row: int) -> int | None:
+    """1-based line of ``path`` holding annotation row ``row`` (None if the file cannot be read)."""
+    try:
+        return _data_line_number(path.read_bytes(), row)
+    except OSError:
+        return None
+
+
 def _raise_first_bad_line(path: Path, data: bytes) -> None:
     for n, raw in enumerate(data.splitlines(), start=1):
         line = raw.decode("utf-8", errors="replace").strip()
@@ -258,12 +287,11 @@ def _raise_first_bad_line(path: Path, data: bytes) -> None:
             fields[:9],
             strict=True,
         ):
-            try:
-                number = int(value)
-            except ValueError:
+            if not _INT_RE.fullmatch(value):
                 raise DataFormatError(
                     path, f"{name} {value!r} is not an integer", line=n, expected=ANNOTATION_FORMAT
-                ) from None
+                )
+            number = int(value)
             if abs(number) >= _INT_LIMIT:
                 raise DataFormatError(
                     path, f"{name} {value} is out of range", line=n, expected=ANNOTATION_FORMAT
@@ -286,18 +314,34 @@ def tracks_from_annotations(columns: dict[str, np.ndarray], scale: float, path: 
     pos = np.stack([cx[order], cy[order]], axis=1) * scale
     if tid.size == 0:
         return []
+    source_row = np.flatnonzero(keep)[order]  # row of ``columns`` behind each sorted row
     starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
     ends = np.r_[starts[1:], tid.size]
     tracks = []
     for s, e in zip(starts, ends, strict=True):
         f = frame[s:e]
         if f.size > 1 and np.any(np.diff(f) == 0):
-            dup = int(f[np.flatnonzero(np.diff(f) == 0)[0]])
-            raise DataFormatError(path, f"track {int(tid[s])} has two rows for frame {dup}")
-        labels_here = np.unique(label[s:e])
-        if labels_here.size != 1:
-            names = [AGENT_CLASSES[i] for i in labels_here]
-            raise DataFormatError(path, f"track {int(tid[s])} changes label: {names}")
+            i = int(np.flatnonzero(np.diff(f) == 0)[0])
+            rows = sorted(int(r) for r in source_row[s + i : s + i + 2])
+            raise DataFormatError(
+                path,
+                f"track {int(tid[s])} has two rows for frame {int(f[i])} (the other on line "
+                f"{_file_line(path, rows[0])})",
+                line=_file_line(path, rows[1]),
+                expected="one row per track and frame",
+            )
+        if np.any(label[s:e] != label[s]):
+            rows = source_row[s:e]
+            first = int(np.argmin(rows))  # the track's first row in the file
+            other = np.flatnonzero(label[s:e] != label[s + first])
+            k = int(other[np.argmin(rows[other])])  # its first row in the file with another label
+            raise DataFormatError(
+                path,
+                f"track {int(tid[s])} changes label: {AGENT_CLASSES[int(label[s + k])]} here, "
+                f"{AGENT_CLASSES[int(label[s + first])]} on line {_file_line(path, int(rows[first]))}",
+                line=_file_line(path, int(rows[k])),
+                expected="one label per track",
+            )
         tracks.append(Track(int(tid[s]), AGENT_CLASSES[int(label[s])], f.copy(), pos[s:e].copy()))
     return tracks
 

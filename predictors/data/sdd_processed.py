@@ -24,7 +24,7 @@ from predictors.data.errors import DataFormatError, DataNotFoundError, read_text
 from predictors.data.root import require_folder
 from predictors.data.scene import FrameIndex, Track
 from predictors.data.sdd import SDD_FPS, load_h_ratios, video_id_from_key
-from predictors.data.windows import WindowConfig, Windows, concatenate, gather_neighbours
+from predictors.data.windows import MAX_COORDINATE_M, WindowConfig, Windows, concatenate, gather_neighbours
 
 LONG_DIR = "ynet_pickles_pixels"
 SHORT_DIR = "ynet_trajnet_split_socialvae_metres"
@@ -121,7 +121,8 @@ def read_longterm_csv(path: Path, ratios: dict[str, float], config: WindowConfig
         line.append(n)
     px = np.asarray(xy, np.float64).reshape(-1, 2)
     scene_arr = np.asarray(scene)
-    scale = _scene_scales(path, scene_arr, ratios)
+    line_arr = np.asarray(line, np.int64)
+    scale = _scene_scales(path, scene_arr, ratios, line_arr)
     return rows_to_windows(
         path,
         scene_arr,
@@ -130,7 +131,7 @@ def read_longterm_csv(path: Path, ratios: dict[str, float], config: WindowConfig
         np.asarray(frame, np.int64),
         px * scale[:, None],
         scale,
-        np.asarray(line, np.int64),
+        line_arr,
         config,
     )
 
@@ -198,22 +199,42 @@ def _txt_line_number(path: Path, row: int) -> int:
 
 def _raise_bad_txt_line(path: Path) -> None:
     for n, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
-        fields = line.split()
+        fields = line.split("#", 1)[0].split()  # np.loadtxt drops '#' comments
         if not fields:
             continue
         if len(fields) != 4:
             raise DataFormatError(path, f"{len(fields)} fields", line=n, expected="4 columns: frame id x y")
-        try:
-            [float(f) for f in fields]
-        except ValueError:
-            raise DataFormatError(
-                path, f"non-numeric field in {line!r}", line=n, expected="frame id x y"
-            ) from None
+        if not all(_is_number(f) for f in fields):
+            raise DataFormatError(path, f"non-numeric field in {line!r}", line=n, expected="frame id x y")
 
 
-def _scene_scales(path: Path, scene: np.ndarray, ratios: dict[str, float]) -> np.ndarray:
+def _is_number(field: str) -> bool:
+    """Whether numpy's text parser reads ``field`` as a float (Python's float() also takes '1_000'
+    and non-ASCII digits, which numpy refuses)."""
+    if not field.isascii() or "_" in field:
+        return False
+    try:
+        float(field)
+    except ValueError:
+        return False
+    return True
+
+
+def _scene_scales(
+    path: Path, scene: np.ndarray, ratios: dict[str, float], line: np.ndarray | None = None
+) -> np.ndarray:
+    """Each row's metres-per-pixel ratio; with ``line`` (each row's file line), an unknown scene is a
+    `DataFormatError` naming the first line that holds it."""
     keys = np.unique(scene)
     missing = [str(k) for k in keys if k not in ratios]
+    if missing and line is not None:
+        row = int(np.flatnonzero(np.isin(scene, missing))[0])
+        raise DataFormatError(
+            path,
+            f"sceneId {str(scene[row])!r} has no metres-per-pixel ratio in H_SDD.txt",
+            line=int(line[row]),
+            expected="a video key of H_SDD.txt's version-A rows, e.g. gates_2",
+        )
     if missing:
         raise DataNotFoundError(f"{path}: no metres-per-pixel ratio in H_SDD.txt for {missing}", ratios)
     lut = {k: ratios[k] for k in keys}
@@ -261,10 +282,16 @@ def rows_to_windows(
                 expected=f"frames {step} apart ({config.fps:g} fps at {SDD_FPS:g} fps video)",
             )
         pos = xy_m[rows]
-        if not np.isfinite(pos).all():
-            g = int(np.flatnonzero(~np.isfinite(pos).all(axis=(1, 2)))[0])
+        bad = ~(np.abs(pos) <= MAX_COORDINATE_M)  # NaN, inf, and sizes no scene has (1e308 m)
+        if bad.any():
+            g, k = (int(v) for v in np.argwhere(bad.any(axis=2))[0])
+            value = float(pos[g, k][bad[g, k]][0])
+            what = "non-finite coordinate" if not np.isfinite(value) else f"coordinate {value:g} m"
             raise DataFormatError(
-                path, f"non-finite coordinate in window {int(wid[starts[g]])}", line=int(line[rows[g, 0]])
+                path,
+                f"{what} in window {int(wid[starts[g]])}",
+                line=int(line[rows[g, k]]),
+                expected=f"finite coordinates within ±{MAX_COORDINATE_M:g} m",
             )
         agents = track[rows[:, 0]]
         tracks = [Track(int(a), "Pedestrian", fr, p) for a, fr, p in zip(agents, f, pos, strict=True)]

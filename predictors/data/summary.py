@@ -11,7 +11,7 @@ from tqdm.auto import tqdm
 from predictors.data import catalog, sdd_processed
 from predictors.data.root import DataRoot, DataRootLike
 from predictors.data.scene import PEDESTRIAN, Scene
-from predictors.data.windows import WindowConfig, count_windows
+from predictors.data.windows import WindowConfig, count_windows, frame_step
 
 
 def scene_summary(scene: Scene) -> dict:
@@ -19,12 +19,22 @@ def scene_summary(scene: Scene) -> dict:
     return {
         "agents_by_class": scene.agents_by_class(),
         "pedestrian_tracks": len({t.agent_id for t in scene.tracks if t.label == PEDESTRIAN and len(t)}),
-        "windows_long": count_windows(scene, WindowConfig.preset("long")),
-        "windows_short": count_windows(scene, WindowConfig.preset("short")),
+        "windows_long": _window_count(scene, WindowConfig.preset("long")),
+        "windows_short": _window_count(scene, WindowConfig.preset("short")),
         "duration_s": round((scene.frame_range[1] - scene.frame_range[0] + 1) / scene.fps, 2),
         "fps": scene.fps,
         "meters_per_pixel": scene.meters_per_pixel,
     }
+
+
+def _window_count(scene: Scene, config: WindowConfig) -> int:
+    """`count_windows`; 0 where the scene's fps cannot be resampled to the setting's (ETH/UCY's 2.5 fps
+    has no 1 fps long-term windows)."""
+    try:
+        frame_step(scene.fps, config.fps)
+    except ValueError:
+        return 0
+    return count_windows(scene, config)
 
 
 def processed_summary(root: Path, progress: bool = False) -> dict[str, dict]:

@@ -15,6 +15,10 @@ import numpy as np
 
 from predictors.data.scene import PEDESTRIAN, FrameIndex, Scene, Track
 
+#: Largest coordinate (metres) a reader accepts: far beyond any recorded scene, and well inside the
+#: float32 range of `Windows.neighbours` (a cast of 1e308 m would be inf there).
+MAX_COORDINATE_M = 1e6
+
 
 @dataclass(frozen=True)
 class WindowConfig:
