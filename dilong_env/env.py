@@ -109,32 +109,42 @@ class DiLongCrowdEnv(gym.Env):
         return copy.deepcopy(DEFAULT_CONFIG)
 
     def _apply_config(self, config: dict[str, Any]) -> None:
+        """Use ``config`` from now on, all or nothing: everything is built and checked first, so a
+        refused config (a `ConfigError` or other ValueError) leaves the env exactly as it was."""
         validate_config(config)
         old = self.config
+        #: the config's data root, resolved once here and handed to everything below
+        data_root = DataRoot.resolve(config["data_root"])
+        scene_ids = catalog.expand_scenes(config["scene"], data_root)
+        for scene_id in scene_ids:
+            catalog.check_scene(scene_id, data_root)
+        setting = SETTINGS[config["forecast"]["setting"]]
+        predictor = None
+        if config["predictor"] != "none":
+            predictor = build_predictor(config["predictor"], setting, config["predictor_kwargs"])
+            if config["observation"]["horizon_steps"] > predictor.pred_len:
+                raise ConfigError(
+                    f"config 'observation.horizon_steps' ({config['observation']['horizon_steps']}) exceeds "
+                    "the "
+                    f"predictor's horizon ({predictor.pred_len} steps at {predictor.fps:g} fps)"
+                )
+        action_type = make_action_type(config["action"], config["observation"]["frame"])
+        observation_type = make_observation_type(config["observation"])
+        spec = SceneAssetSpec.from_config(config, data_root)
+        # all checked: from here on nothing can refuse the config
         self.config = config
         self.dt = 1.0 / config["policy_hz"]
         self.substeps = round(config["physics_hz"] / config["policy_hz"])
         self.metadata = {**self.metadata, "render_fps": config["policy_hz"]}
-        #: the config's data root, resolved once here and handed to everything below
-        self.data_root = DataRoot.resolve(config["data_root"])
-        self.scene_ids = catalog.expand_scenes(config["scene"], self.data_root)
-        for scene_id in self.scene_ids:
-            catalog.check_scene(scene_id, self.data_root)
-        self.setting = SETTINGS[config["forecast"]["setting"]]
-        self.predictor = None
-        if config["predictor"] != "none":
-            self.predictor = build_predictor(config["predictor"], self.setting, config["predictor_kwargs"])
-            if config["observation"]["horizon_steps"] > self.predictor.pred_len:
-                raise ConfigError(
-                    f"config 'observation.horizon_steps' ({config['observation']['horizon_steps']}) exceeds "
-                    "the "
-                    f"predictor's horizon ({self.predictor.pred_len} steps at {self.predictor.fps:g} fps)"
-                )
-        self.action_type = make_action_type(config["action"], config["observation"]["frame"])
-        self.observation_type = make_observation_type(config["observation"])
+        self.data_root = data_root
+        self.scene_ids = scene_ids
+        self.setting = setting
+        self.predictor = predictor
+        self.action_type = action_type
+        self.observation_type = observation_type
         self.action_space = self.action_type.space
         self.observation_space = self.observation_type.space
-        assets_changed = self._assets.configure(SceneAssetSpec.from_config(config, self.data_root))
+        assets_changed = self._assets.configure(spec)
         if assets_changed or not old or _pool_key(old) != _pool_key(config):
             self._replace_pool: dict[str, list[Episode]] = {}  # scene -> its replace episodes
             self._episode_candidates: dict[str, ReplayWithFreeStartGoal] = {}

@@ -11,12 +11,15 @@ Manifests carry a content checksum (``"sha256"``, `predictors.integrity.sign_jso
 Checksum policy: a manifest WITHOUT a checksum (one written by hand) is accepted, because every
 episode is checked against its scene whenever it is used (`check_episode`, called by
 ``reset(options={"episode": ...})``; `validate_manifest` checks a whole manifest up front), so a
-hand-written episode cannot run silently wrong; one WITH a checksum is always verified.
+hand-written episode cannot run silently wrong; one WITH a checksum is always verified. A top-level
+key other than a manifest's own (a damaged ``"sha256"`` key above all) is refused, so a damaged
+checksum key never makes an edited manifest read as a hand-written one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
 import numbers
@@ -318,6 +321,16 @@ def write_manifest(path: str | Path, episodes: list[Episode], meta: dict | None 
         raise ValueError(f"cannot write episode manifest {path}: {exc.strerror or exc}") from None
 
 
+#: Every top-level key a manifest may hold (its checksum is optional: see the module docstring).
+_MANIFEST_KEYS = ("format", "version", "meta", "episodes", JSON_KEY)
+
+
+def _looks_like_checksum_key(key: str) -> bool:
+    """Whether ``key`` reads as a damaged ``"sha256"`` (a changed, added or lost character or two)."""
+    folded = key.strip().lower()
+    return folded.startswith("sha") or difflib.SequenceMatcher(None, folded, JSON_KEY).ratio() >= 0.6
+
+
 def read_manifest(path: str | Path) -> list[Episode]:
     """Episodes of a manifest; one-sentence errors naming the file (and the episode's index)."""
     path = Path(path)
@@ -349,6 +362,18 @@ def read_manifest(path: str | Path) -> list[Episode]:
         raise ValueError(
             f"{path}: manifest version {doc.get('version')!r}, this version reads {MANIFEST_VERSION}"
         )
+    unknown = sorted((k for k in doc if k not in _MANIFEST_KEYS), key=repr)
+    if unknown:
+        key = unknown[0]
+        text = repr(key) if len(repr(key)) <= 40 else repr(key)[:37] + "..."
+        hint = (
+            f"a damaged {JSON_KEY!r} checksum key? write it again with the command that made it, or delete "
+            "the key if you edited it on purpose"
+            if isinstance(key, str) and _looks_like_checksum_key(key)
+            else f"a manifest holds only {', '.join(repr(k) for k in _MANIFEST_KEYS)}"
+        )
+        more = f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""
+        raise ValueError(f"{path}: unknown top-level key {text}{more} ({hint})")
     try:
         doc = verify_json(doc, path, required=False)  # policy: see the module docstring
     except ChecksumError as exc:

@@ -224,12 +224,6 @@ def test_unknown_config_keys_are_refused_naming_them(where: str, key: str) -> No
 
 
 # --------------------------------------------------------------------------- 4. bugs found
-@pytest.mark.xfail(
-    strict=True,
-    reason="dilong_env/env.py:114 (_apply_config) assigns self.config before build_predictor / the horizon "
-    "check / expand_scenes can refuse it, so a refused reset(options={'config': ...}) leaves the env half "
-    "reconfigured: later plain resets run without forecasts, or crash with a numpy broadcast error",
-)
 @pytest.mark.parametrize(
     "bad",
     [{"predictor": "bogus"}, {"observation": {"horizon_steps": 31}}, {"predictor_kwargs": {"zzz": 1}}],

@@ -10,8 +10,9 @@ the undamaged file's result bit for bit, or (raw data only) another sane result;
 traceback, never a silently different number from a checksummed file, no other file changed.
 
 The loops here are the CI profile (``DILONG_FUZZ=long`` runs 20x more); ``python -m
-benchmarks.fuzz --profile long`` runs >= 10,000 damaged files. Failures of the bugs recorded at the
-end (each a strict xfail reproduction) are tolerated in the loops, any other fails them.
+benchmarks.fuzz --profile long`` runs >= 10,000 damaged files. A known bug's failures may be
+tolerated in the loops (`KNOWN`) only beside a strict xfail reproduction; any other fails them. The
+tests below each reproduce a bug the suite found, now fixed.
 """
 
 from __future__ import annotations
@@ -49,13 +50,9 @@ TRIALS = {
     "policy_config": 40,
     "policy_model_unsigned": 40,
 }
-#: Failures the loops may meet, by kind: each is a bug reproduced by the xfail test named beside it.
-KNOWN: dict[str, list[tuple[str, str]]] = {
-    "manifest": [(r"checksum key renamed", "test_bug_manifest_with_damaged_checksum_key_is_read")],
-    "checkpoint": [  # any failure of a checkpoint re-saved with a wrong-typed, missing or extra config value
-        (r"re-saved with checksums -> ", "test_bug_checkpoint_config_errors"),
-    ],
-}
+#: Failures the loops may meet, by kind, each a known bug reproduced by a strict xfail test named
+#: beside it (none open now: a new one goes here with its reproduction).
+KNOWN: dict[str, list[tuple[str, str]]] = {}
 
 
 @pytest.fixture(scope="module")
@@ -319,12 +316,7 @@ def test_eth_ucy_huge_coordinate_is_refused(data_root: Path, tmp_path: Path) -> 
         assert fuzz.ETH_FILE in str(exc)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="dilong_env/episodes.py:353 verify_json(required=False): a manifest whose 'sha256' key is damaged "
-    "reads as hand-written, so a changed start_time in it is used silently",
-)
-def test_bug_manifest_with_damaged_checksum_key_is_read(manifest: fuzz.Manifest) -> None:
+def test_manifest_with_damaged_checksum_key_is_refused(manifest: fuzz.Manifest) -> None:
     from dilong_env.episodes import read_manifest
 
     doc = json.loads(manifest.original)
@@ -355,13 +347,6 @@ def test_cache_header_missing_an_array_is_rebuilt(workdir: Path) -> None:
         kind.target.write_bytes(kind.original)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="predictors/dilong/training.py:406-418 and serving.py:69 do not check a checkpoint's config: an "
-    "unknown field gives a ValueError that does not name the file, a missing one a 15-line state_dict "
-    "message, a wrong-typed "
-    "field (d_model 'x', crop None) a TypeError traceback, at load or later at predict",
-)
 @pytest.mark.parametrize(
     "edit",
     [
@@ -373,7 +358,7 @@ def test_cache_header_missing_an_array_is_rebuilt(workdir: Path) -> None:
     ],
     ids=["unknown-field", "missing-field", "wrong-type", "crop-none", "list-factor"],
 )
-def test_bug_checkpoint_config_errors(tmp_path: Path, edit: tuple) -> None:
+def test_checkpoint_config_errors_are_one_sentence(tmp_path: Path, edit: tuple) -> None:
     import torch
 
     from predictors.dilong.serving import DEFAULT_CHECKPOINT, DiLongPredictor

@@ -60,7 +60,7 @@ class DiLongPredictor(BasePredictor):
             )
             raise FileNotFoundError(f"Di-Long checkpoint {path} does not exist: {hint}")
         payload = load_checkpoint(path)
-        self.net, self.spec, self.train_config = build_model(payload)
+        self.net, self.spec, self.train_config = build_model(payload, path)
         self.net.eval()
         self.checkpoint = str(path)
         #: what forecast caches key on: the weights' content, whichever file they came from

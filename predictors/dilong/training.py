@@ -48,7 +48,7 @@ from predictors.data.root import DataRoot
 from predictors.data.windows import WindowConfig, Windows
 from predictors.dilong.crops import CropSpec, SceneMaps, to_meters
 from predictors.dilong.dataset import WindowDataset
-from predictors.dilong.model import DiLongConfig, DiLongNet
+from predictors.dilong.model import _DISTILLATIONS, DiLongConfig, DiLongNet
 from predictors.integrity import ChecksumError, digest_arrays, json_digest
 from predictors.metrics import displacement_errors
 
@@ -355,6 +355,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, An
             f"{path} is damaged: its weights or optimiser state do not match their checksums; copy it "
             "again or train it again"
         )
+    check_stored_config(payload, f"checkpoint {path}")
     return payload
 
 
@@ -403,20 +404,161 @@ def _history_from_csv(csv_path: Path, payload: dict[str, Any]) -> list[dict[str,
     return [by_epoch[e] for e in sorted(by_epoch)]
 
 
-def build_model(payload: dict[str, Any]) -> tuple[DiLongNet, CropSpec, dict]:
-    """The network, crop spec and train config stored in a checkpoint."""
-    cfg = payload["model_config"]
-    known = {f.name for f in dataclasses.fields(DiLongConfig)}
-    if set(cfg) - known:
+def build_model(payload: dict[str, Any], path: str | Path | None = None) -> tuple[DiLongNet, CropSpec, dict]:
+    """The network, crop spec and train config stored in a checkpoint (``path``: named in errors).
+
+    Every stored config is checked first (`check_stored_config`): a wrong-typed, missing or extra
+    value is one ValueError sentence naming the checkpoint and the key, never a traceback.
+    """
+    where = f"checkpoint {path}" if path is not None else "checkpoint"
+    mcfg, spec, train_config = check_stored_config(payload, where)
+    try:
+        net = DiLongNet(mcfg)
+    except Exception as exc:  # sizes the config allows but torch cannot build (e.g. out of memory)
         raise ValueError(
-            f"checkpoint model config has unknown fields {sorted(set(cfg) - known)}: another version?"
-        )
-    net = DiLongNet(DiLongConfig(**cfg))
+            f"{where}: cannot build the network its model_config describes ({_one_line(exc)})"
+        ) from None
     try:
         net.load_state_dict(payload["model"])
-    except RuntimeError as exc:
-        raise ValueError(f"checkpoint weights do not match its config: {exc}") from None
-    return net, CropSpec(**payload["crop"]), payload["train_config"]
+    except (RuntimeError, TypeError, ValueError, AttributeError, KeyError) as exc:
+        first = _one_line(exc).split(":")[0]
+        raise ValueError(
+            f"{where}: its weights do not match its model_config ({first}): another version, or an "
+            "edited config?"
+        ) from None
+    return net, spec, train_config
+
+
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+#: DiLongConfig fields that must be above 0 (the other numbers: at least 0), and their upper limits.
+_MODEL_POSITIVE = frozenset(
+    {"obs_len", "pred_len", "grid", "unet_centre", "d_model", "n_layers", "n_heads", "kv_heads", "ff_mult",
+     "chunk", "patch_size", "ttst_draws", "sigma", "temperature", "waypoint_sigma_factor", "waypoint_ratio"}
+)  # fmt: skip
+_MODEL_OPTIONAL_INT = frozenset({"anchor", "heatmap_radius"})
+_MODEL_INT_TUPLES = frozenset({"unet_encoder", "unet_decoder"})
+_MAX_INT = 10**6  # no size or count of a Di-Long config comes near this
+
+
+def _check_section(payload: dict[str, Any], section: str, cls: type, where: str) -> dict[str, Any]:
+    cfg = payload.get(section)
+    if section not in payload:
+        raise ValueError(f"{where} has no {section!r} (written by another version?)")
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{where}: {section} must be a dict of {cls.__name__} fields, got {_shown(cfg)}")
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted((k for k in cfg if k not in known), key=repr)
+    if unknown:
+        raise ValueError(
+            f"{where}: {section} has unknown field(s) {_shown(unknown, 120)} (written by another version?)"
+        )
+    missing = [k for k in known if k not in cfg]
+    if missing:
+        raise ValueError(f"{where}: {section} lacks field(s) {missing} (written by another version?)")
+    return cfg
+
+
+def _check_number(
+    where: str, key: str, value: Any, kind: str, positive: bool, optional: bool = False
+) -> None:
+    if optional and value is None:
+        return
+    if kind == "int":
+        ok = _is_int(value) and (value >= 1 if positive else value >= 0) and value <= _MAX_INT
+        want = f"a whole number {'from 1' if positive else 'from 0'} to {_MAX_INT}"
+    else:
+        ok = (
+            isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, (bool, np.bool_))
+            and _finite(value)
+            and (value > 0 if positive else value >= 0)
+        )
+        want = f"a finite number {'above 0' if positive else 'of at least 0'}"
+    if not ok:
+        raise ValueError(
+            f"{where}: {key} must be {want}{' or None' if optional else ''}, got {_shown(value)}"
+        )
+
+
+def _finite(value: Any) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        return False
+
+
+def check_stored_config(
+    payload: dict[str, Any], where: str = "checkpoint"
+) -> tuple[DiLongConfig, CropSpec, dict]:
+    """The model config, crop spec and train config of a checkpoint's payload, checked.
+
+    A wrong-typed, out-of-range, missing or extra value is a one-sentence ValueError that names
+    ``where`` (the checkpoint) and the key; what a valid checkpoint stores comes back unchanged.
+    """
+    cfg = _check_section(payload, "model_config", DiLongConfig, where)
+    defaults = {f.name: f.default for f in dataclasses.fields(DiLongConfig)}
+    for key, value in cfg.items():
+        name = f"model_config {key!r}"
+        if key in _MODEL_INT_TUPLES:
+            if (
+                not isinstance(value, (tuple, list))
+                or not 1 <= len(value) <= 16
+                or not all(_is_int(v) and 1 <= v <= _MAX_INT for v in value)
+            ):
+                raise ValueError(
+                    f"{where}: {name} must be 1 to 16 whole numbers of at least 1, got {_shown(value)}"
+                )
+        elif key in _MODEL_OPTIONAL_INT:
+            _check_number(where, name, value, "int", False, optional=True)
+        elif key == "distillation":
+            if not isinstance(value, str) or value not in _DISTILLATIONS:
+                raise ValueError(
+                    f"{where}: {name} must be one of {list(_DISTILLATIONS)}, got {_shown(value)}"
+                )
+        elif isinstance(defaults[key], bool):
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"{where}: {name} must be True or False, got {_shown(value)}")
+        elif isinstance(defaults[key], int):
+            _check_number(where, name, value, "int", key in _MODEL_POSITIVE)
+        elif isinstance(defaults[key], float):
+            _check_number(where, name, value, "float", key in _MODEL_POSITIVE)
+    if not cfg["dropout"] < 1:
+        raise ValueError(f"{where}: model_config 'dropout' must be below 1, got {_shown(cfg['dropout'])}")
+    if cfg["sigma"] > cfg["grid"]:
+        raise ValueError(
+            f"{where}: model_config 'sigma' ({cfg['sigma']!r} cells) exceeds its 'grid' ({cfg['grid']} cells)"
+        )
+    try:
+        mcfg = DiLongConfig(**cfg)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: model_config is not a valid DiLongConfig: {_one_line(exc)}") from None
+
+    crop = _check_section(payload, "crop", CropSpec, where)
+    _check_number(where, "crop 'grid'", crop["grid"], "int", True)
+    _check_number(where, "crop 'meters_per_cell'", crop["meters_per_cell"], "float", True)
+    _check_number(where, "crop 'n_classes'", crop["n_classes"], "int", True)
+    _check_number(where, "crop 'subcell'", crop["subcell"], "int", True)
+    try:
+        spec = CropSpec(**crop)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: crop is not a valid CropSpec: {_one_line(exc)}") from None
+    if spec.grid != mcfg.grid:
+        raise ValueError(f"{where}: crop 'grid' ({spec.grid}) differs from model_config 'grid' ({mcfg.grid})")
+
+    train_config = payload.get("train_config")
+    if not isinstance(train_config, dict) or not all(isinstance(k, str) for k in train_config):
+        raise ValueError(f"{where}: train_config must be a dict of options, got {_shown(train_config)}")
+    _check_number(where, "'fps'", payload.get("fps"), "float", True)
+    return mcfg, spec, train_config
 
 
 # --------------------------------------------------------------------------- evaluation
