@@ -34,6 +34,8 @@ from predictors.atomic import atomic_write_json
 from predictors.data.scene import PEDESTRIAN
 from predictors.integrity import JSON_KEY, ChecksumError, sign_json, verify_json
 
+#: Datasets whose scenes an episode can name (the processed splits are windows, not scenes).
+SCENE_DATASETS = ("sdd", "ind", "eth-ucy", "synthetic")
 MANIFEST_VERSION = 1
 MANIFEST_FORMAT = "dilong-crowd/episodes"
 
@@ -82,6 +84,12 @@ class Episode:
         scene, protocol = data["scene"], data.get("protocol", "replace")
         if not isinstance(scene, str) or not scene:
             raise ValueError(f"{where}: 'scene' must be a non-empty scene id string, got {_describe(scene)}")
+        dataset, sep, name = scene.partition(":")
+        if not sep or not name or dataset not in SCENE_DATASETS:
+            raise ValueError(
+                f"{where}: scene {scene!r} is not a scene id '<dataset>:<name>' of "
+                f"{', '.join(SCENE_DATASETS)} (e.g. 'sdd:gates/video2', 'synthetic:plaza')"
+            )
         if not isinstance(protocol, str):
             raise ValueError(f"{where}: 'protocol' must be 'replace' or 'random', got {_describe(protocol)}")
         try:

@@ -294,3 +294,14 @@ def test_record_episode_refuses_max_steps_below_one(env: DiLongCrowdEnv, tmp_pat
     for bad in (0, -5, 2.5):
         with pytest.raises(ValueError, match="max_steps must be a whole number of steps, at least 1"):
             record_episode(video_env, tmp_path / "v.mp4", max_steps=bad, progress=False)
+
+
+def test_a_manifest_scene_that_is_no_scene_id_names_the_file_and_episode(tmp_path) -> None:
+    # found by the long fuzz profile: a re-signed manifest whose scene is 'é' was refused later, by
+    # the catalogue, in a message that did not name the manifest
+    from dilong_env.episodes import Episode, read_manifest, write_manifest
+
+    good = Episode(scene="synthetic:plaza", start_time=0.0, start=(5.0, 5.0), goal=(9.0, 5.0), time_limit=8.0)
+    path = write_manifest(tmp_path / "m.json", [good, dataclasses.replace(good, scene="é")])
+    with pytest.raises(ValueError, match=r"m\.json: episode 1: scene 'é' is not a scene id"):
+        read_manifest(path)
