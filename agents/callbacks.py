@@ -110,3 +110,29 @@ class EpisodeLogCallback(BaseCallback):
         writer.writeheader()
         writer.writerows(self.rows)
         atomic_write_text(self.path, buf.getvalue())
+
+
+class ThreadSplitCallback(BaseCallback):
+    """Torch threads by phase: ``collect`` while worker processes step the envs, ``update`` for PPO's update.
+
+    While workers step the envs the cores are theirs, and a multi-threaded policy forward in this
+    process only competes with them for every step; during the update the workers wait, so the
+    update may use every core.
+    """
+
+    def __init__(self, collect: int = 1, update: int = 1, verbose: int = 0):
+        super().__init__(verbose)
+        self.collect, self.update = int(collect), int(update)
+
+    def _on_rollout_start(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.collect)
+
+    def _on_rollout_end(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.update)
+
+    def _on_step(self) -> bool:
+        return True

@@ -41,7 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from agents.callbacks import EpisodeLogCallback, ManifestEvalCallback, TqdmCallback
+from agents.callbacks import EpisodeLogCallback, ManifestEvalCallback, ThreadSplitCallback, TqdmCallback
 from agents.envs import ENV_NAME, build_vec_env, default_eval_scenes, generate_eval_episodes, make_env_config
 from agents.features import CrowdFeaturesExtractor
 from agents.train_config import TrainConfig
@@ -184,6 +184,9 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         model.set_logger(configure(str(out / "logs"), formats))
         cloning = _clone(config, env_config, model, progress) if config.bc_teacher else None
         callbacks: list[BaseCallback] = [EpisodeLogCallback(str(out / "logs" / "episodes.csv"))]
+        if config.workers > 1:
+            # the workers own the cores while they step; the update may use torch_threads of them
+            callbacks.append(ThreadSplitCallback(collect=1, update=th.get_num_threads()))
         evaluator = None
         if config.eval_freq > 0:
             evaluator = ManifestEvalCallback(

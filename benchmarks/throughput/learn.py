@@ -16,6 +16,7 @@ def learn_throughput(
     """
     import torch
 
+    from agents.callbacks import ThreadSplitCallback
     from agents.envs import build_vec_env
     from agents.train import build_model
     from agents.train_config import TrainConfig
@@ -28,7 +29,9 @@ def learn_throughput(
     venv = build_vec_env(env_config, n_envs, start_method, workers)
     try:
         model = build_model(config, venv)
-        model.learn(n_steps * n_envs)  # first rollout: forecast cache, allocation, warm caches
+        # with worker processes the policy runs on one thread while they step, on all for the update
+        split = ThreadSplitCallback(collect=1 if workers > 1 else threads, update=threads)
+        model.learn(n_steps * n_envs, callback=split)  # first rollout: forecast cache, warm caches
         collect = {"s": 0.0}
 
         def timed(fn):
@@ -43,7 +46,7 @@ def learn_throughput(
         model.collect_rollouts = timed(model.collect_rollouts)
         steps = rollouts * n_steps * n_envs
         start = time.perf_counter()
-        model.learn(steps, reset_num_timesteps=False)
+        model.learn(steps, reset_num_timesteps=False, callback=split)
         wall = time.perf_counter() - start
     finally:
         venv.close()
