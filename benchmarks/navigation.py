@@ -171,9 +171,16 @@ def delta_pairs(rows: Sequence[Row]) -> list[tuple[str, Row, Row]]:
         for ra in trained:
             for rb in trained:
                 same_method = ra.algo == rb.algo and ra.residual == rb.residual
+                # rows trained here by seed ("PPO cv seed 1") pair with the same seed only
+                same_method = same_method and _seed_of(ra.label) == _seed_of(rb.label)
                 if ra.forecast == fa and rb.forecast == fb and same_method:
                     out.append((f"{ra.label} ({fa}) - {rb.label} ({fb})", ra, rb))
     return out
+
+
+def _seed_of(label: str) -> str | None:
+    head, sep, seed = label.rpartition(" seed ")
+    return seed if sep and head and seed.isdigit() else None
 
 
 def compute_deltas(
@@ -548,6 +555,42 @@ def plot_deltas(deltas: list[dict], path: Path) -> None:
     save_figure(fig, path)
 
 
+def train_rows(args: argparse.Namespace, runner: Any, data_root: str | None) -> list[Row]:
+    """Train ``--train`` forecasts x ``--train-seeds`` PPO policies as grid jobs; their rows.
+
+    Each training is one `benchmarks.grid.kinds.agent_training_job` into ``OUT/runs/navigation/
+    train/<forecast>-seed<s>``, recorded like every job, so a rerun trains only what is missing.
+    """
+    from agents.train_config import FORECASTS, TrainConfig
+    from benchmarks.grid.kinds import agent_training_job
+    from predictors.cli import json_object
+
+    unknown = sorted(set(args.train) - set(FORECASTS))
+    if unknown:
+        raise ValueError(f"--train: unknown forecast(s) {unknown}; expected some of {sorted(FORECASTS)}")
+    if args.train_seeds < 1 or args.train_steps < 1:
+        raise ValueError("--train-seeds and --train-steps must be at least 1")
+    overrides = json_object(args.train_overrides, "--train-overrides", '{"n_envs": 16}')
+    folder = args.out / "runs" / NAME / "train"
+    specs = []
+    for forecast in args.train:
+        for seed in range(args.train_seeds):
+            run = str(folder / f"{forecast}-seed{seed}")
+            fields = {"forecast": forecast, "seed": seed, "total_steps": args.train_steps, "out": run,
+                      "data_root": data_root, **overrides}  # fmt: skip
+            config = TrainConfig.from_dict(fields)
+            specs.append(
+                (f"PPO {forecast} seed {seed}", agent_training_job(f"train {forecast} seed {seed}", config))
+            )
+    grid = run_grid(
+        [job for _, job in specs], runner, folder / "jobs", not args.no_progress, desc="trainings"
+    )
+    failed = [job.name for _, job in specs if job.name in grid.failed]
+    if failed:
+        raise ValueError(f"trainings failed: {', '.join(failed)} (see {folder / 'jobs'})")
+    return [trained_row(label, grid.results[job.name]["model"]) for label, job in specs]
+
+
 def _rescore_file(path: Path, out: Path, seed: int) -> int:
     from predictors.integrity import verify_json
 
@@ -595,6 +638,19 @@ def main(argv: list[str] | None = None) -> int:
         "--no-progress", "--quiet", dest="no_progress", action="store_true", help="no progress bar"
     )
     parser.add_argument(
+        "--train",
+        nargs="+",
+        default=[],
+        metavar="FORECAST",
+        help="train a PPO policy per forecast and seed first (grid jobs, run by --backend), then "
+        "evaluate them as rows: e.g. --train none cv dilong --train-seeds 3 --train-steps 1000000",
+    )
+    parser.add_argument("--train-seeds", type=int, default=1, help="training seeds per forecast (default 1)")
+    parser.add_argument("--train-steps", type=int, default=200_000, help="env steps per training")
+    parser.add_argument(
+        "--train-overrides", default=None, help="TrainConfig fields as JSON for every training"
+    )
+    parser.add_argument(
         "--rescore",
         type=Path,
         default=None,
@@ -635,6 +691,11 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rows.append(trained_row(label, path))
         except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+    if args.train:
+        try:
+            rows += train_rows(args, runner, data_root)
+        except ValueError as exc:
             parser.error(str(exc))
     budgets = {(r.algo, r.total_steps) for r in rows if r.path is not None}
     if len({a for a, _ in budgets}) < len(budgets):

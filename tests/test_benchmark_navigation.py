@@ -149,3 +149,25 @@ def test_each_guidance_runs_the_manifests_again(cache_dir: Path) -> None:
     # the same planner under the same guidance drives the same episodes
     _, path, restricted = result["records"]
     assert path["episodes"]["success"] == restricted["episodes"]["success"]
+
+
+def test_trainings_run_as_grid_jobs_then_as_rows(tmp_path: Path) -> None:
+    tiny = {"n_steps": 32, "batch_size": 32, "n_epochs": 1, "n_envs": 2, "eval_freq": 0, "checkpoint_freq": 0,
+            "n_eval_episodes": 1, "features_dim": 16, "robot_dim": 8, "agent_dim": 8, "forecast_dim": 8,
+            "obstacle_dim": 8, "net_arch": [16],
+            "env_config": {"forecast": {"cache": False}, "episode": {"max_time": 30.0}}}  # fmt: skip
+    argv = ["--quick", "--quiet", "--out", str(tmp_path), "--rows", "goal", "--max-episodes", "2", "--train",
+            "none", "cv", "--train-steps", "64", "--train-overrides", json.dumps(tiny)]  # fmt: skip
+    assert navigation.main(argv) == 0
+    doc = json.loads((tmp_path / "navigation.json").read_text())
+    labels = {r["label"] for r in doc["records"]}
+    assert {"PPO none seed 0", "PPO cv seed 0"} <= labels
+    assert any(d["comparison"] == "PPO cv seed 0 (cv) - PPO none seed 0 (none)" for d in doc["deltas"])
+    jobs = sorted(p.name for p in (tmp_path / "runs" / "navigation" / "train" / "jobs").glob("*.json"))
+    assert len(jobs) == 2  # one record per training: a rerun trains nothing
+    assert navigation.main(argv) == 0
+    again = sorted(p.name for p in (tmp_path / "runs" / "navigation" / "train" / "jobs").glob("*.json"))
+    assert again == jobs
+    with pytest.raises(SystemExit) as refused:  # argparse's parser.error: one line, exit status 2
+        navigation.main(["--quick", "--quiet", "--out", str(tmp_path), "--train", "bogus"])
+    assert refused.value.code == 2
