@@ -22,12 +22,9 @@ from dilong_env.world import WorldConfig, extract_obstacles
 from predictors.data import catalog
 from predictors.data.cache import ArrayCache
 from predictors.data.root import DataRoot
-from predictors.data.scene import AGENT_CLASSES, PEDESTRIAN, SEMANTIC_CLASSES, Scene
+from predictors.data.scene import AGENT_CLASSES, BLOCKING_CLASSES, PEDESTRIAN, WALKABLE_CLASSES, Scene
 from predictors.protocol import Predictor, SceneContext
 
-#: Semantic classes the robot cannot enter (become pymunk obstacles): structure and tree.
-BLOCKING_CLASSES = (SEMANTIC_CLASSES.index("structure"), SEMANTIC_CLASSES.index("tree"))
-WALKABLE_CLASSES = tuple(i for i in range(len(SEMANTIC_CLASSES)) if i not in BLOCKING_CLASSES and i != 0)
 CLASS_INDEX = {name: i for i, name in enumerate(AGENT_CLASSES)}
 
 

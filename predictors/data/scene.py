@@ -20,6 +20,12 @@ PEDESTRIAN = "Pedestrian"
 
 #: The 6 semantic classes of the Y-Net SDD/inD masks (label value = index).
 SEMANTIC_CLASSES: tuple[str, ...] = ("unlabeled", "pavement", "road", "structure", "terrain", "tree")
+#: Classes nobody walks through (the env's static obstacles): structure and tree.
+BLOCKING_CLASSES: tuple[int, ...] = (SEMANTIC_CLASSES.index("structure"), SEMANTIC_CLASSES.index("tree"))
+#: Classes people walk on: pavement, road, terrain (unlabeled is neither).
+WALKABLE_CLASSES: tuple[int, ...] = tuple(
+    i for i in range(1, len(SEMANTIC_CLASSES)) if i not in BLOCKING_CLASSES
+)
 
 
 @dataclass(frozen=True, eq=False)

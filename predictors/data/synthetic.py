@@ -19,12 +19,17 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from predictors.data.scene import PEDESTRIAN, SEMANTIC_CLASSES, Scene, Track
+from predictors.data.scene import (
+    BLOCKING_CLASSES,
+    PEDESTRIAN,
+    SEMANTIC_CLASSES,
+    WALKABLE_CLASSES,
+    Scene,
+    Track,
+)
 from predictors.social_force import SocialForceConfig, step
 
 UNLABELED, PAVEMENT, ROAD, STRUCTURE, TERRAIN, TREE = range(len(SEMANTIC_CLASSES))
-BLOCKING_CLASSES: tuple[int, ...] = (STRUCTURE, TREE)
-WALKABLE_CLASSES: tuple[int, ...] = (PAVEMENT, ROAD, TERRAIN)
 BIKER = "Biker"
 
 #: BGR colour of each semantic class in the rendered reference image.
