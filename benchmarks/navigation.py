@@ -31,6 +31,7 @@ forecast-MPC with cv and oracle (no data needed; for CI).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -89,6 +90,7 @@ class Row:
     checkpoint: str | None = None  # trained with dilong: the checkpoint its run used, if it named one
     residual: str | None = None  # trained as a residual on this planner (agents.residual)
     guidance: str | None = None  # trained: the env guidance it saw, the only one it runs under
+    seed: int | None = None  # trained by --train: its training seed (deltas pair the same seed)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if v is not None}
@@ -170,17 +172,10 @@ def delta_pairs(rows: Sequence[Row]) -> list[tuple[str, Row, Row]]:
     for fa, fb in TRAINED_DELTAS:
         for ra in trained:
             for rb in trained:
-                same_method = ra.algo == rb.algo and ra.residual == rb.residual
-                # rows trained here by seed ("PPO cv seed 1") pair with the same seed only
-                same_method = same_method and _seed_of(ra.label) == _seed_of(rb.label)
+                same_method = ra.algo == rb.algo and ra.residual == rb.residual and ra.seed == rb.seed
                 if ra.forecast == fa and rb.forecast == fb and same_method:
                     out.append((f"{ra.label} ({fa}) - {rb.label} ({fb})", ra, rb))
     return out
-
-
-def _seed_of(label: str) -> str | None:
-    head, sep, seed = label.rpartition(" seed ")
-    return seed if sep and head and seed.isdigit() else None
 
 
 def compute_deltas(
@@ -419,18 +414,16 @@ def rescore(payload: dict[str, Any], seed: int = 0) -> dict[str, Any]:
     """
     from agents.evaluation import aggregate
 
+    # the row metrics the stored outcomes hold (a rate from its outcome, a mean from its value)
+    stored = [m for m in METRICS if m.removesuffix("_rate") in EPISODE_KEYS]
     out = dict(payload)
     records, per_manifest = [], {}
     for rec in payload.get("records", []):
         eps = rec["episodes"]
         episodes = [{k: eps[k][i] for k in eps} for i in range(len(eps["index"]))]
-        filled = [{k: e.get(k) for k in ("success", "collision", "timeout", "time_to_goal", "path_length",
-                                          "min_distance", "intimate_share", "personal_share", "jerk")}
-                  for e in episodes]  # fmt: skip
-        agg = aggregate(filled, seed=seed)
+        agg = aggregate(episodes, seed=seed)
         new = dict(rec)
-        for key in ("success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length",
-                    "personal_share"):  # fmt: skip
+        for key in stored:
             new[key], new[f"{key}_ci"] = agg[key], agg[f"{key}_ci"]
         records.append(new)
         per_manifest.setdefault(rec["manifest"], {})[rec["label"]] = episodes
@@ -572,7 +565,7 @@ def train_rows(args: argparse.Namespace, runner: Any, data_root: str | None) -> 
         raise ValueError("--train-seeds and --train-steps must be at least 1")
     overrides = json_object(args.train_overrides, "--train-overrides", '{"n_envs": 16}')
     folder = args.out / "runs" / NAME / "train"
-    specs = []
+    specs, seeds = [], []
     for forecast in args.train:
         for seed in range(args.train_seeds):
             run = str(folder / f"{forecast}-seed{seed}")
@@ -582,13 +575,17 @@ def train_rows(args: argparse.Namespace, runner: Any, data_root: str | None) -> 
             specs.append(
                 (f"PPO {forecast} seed {seed}", agent_training_job(f"train {forecast} seed {seed}", config))
             )
+            seeds.append(seed)
     grid = run_grid(
         [job for _, job in specs], runner, folder / "jobs", not args.no_progress, desc="trainings"
     )
     failed = [job.name for _, job in specs if job.name in grid.failed]
     if failed:
         raise ValueError(f"trainings failed: {', '.join(failed)} (see {folder / 'jobs'})")
-    return [trained_row(label, grid.results[job.name]["model"]) for label, job in specs]
+    return [
+        dataclasses.replace(trained_row(label, grid.results[job.name]["model"]), seed=seed)
+        for (label, job), seed in zip(specs, seeds, strict=True)
+    ]
 
 
 def _rescore_file(path: Path, out: Path, seed: int) -> int:
