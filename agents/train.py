@@ -1,18 +1,20 @@
 """Train SB3 PPO / SAC agents on `DiLongCrowd-v0`: `build_model`, `train` and its run folder.
 
 ``train(TrainConfig(...))`` (`agents.train_config`) builds the vectorised training env
-(`agents.envs.build_vec_env`: ``SubprocVecEnv`` for n_envs > 1, else ``DummyVecEnv``; both under
-``VecMonitor``), a ``MultiInputPolicy`` on top of `agents.features.CrowdFeaturesExtractor`, an
-``EvalCallback`` that replays a fixed episode manifest of held-apart scenes in order
-(`agents.callbacks.ManifestEvalCallback` over `agents.envs.ManifestEpisodes`), and a
-``CheckpointCallback``; `agents.sb3_policy` loads the result and runs it through the planners'
-evaluator. A run folder holds::
+(`agents.envs.build_vec_env`: ``n_envs`` envs in this process or over ``workers`` worker
+processes, under ``VecMonitor``, optionally ``VecNormalize``), a ``MultiInputPolicy`` on top of
+`agents.features.CrowdFeaturesExtractor`, an ``EvalCallback`` that replays a fixed episode
+manifest of held-apart scenes in order (`agents.callbacks.ManifestEvalCallback` over
+`agents.envs.ManifestEpisodes`), and a ``CheckpointCallback``; `agents.sb3_policy` loads the
+result and runs it through the planners' evaluator. A run folder holds::
 
-    model.zip            the final model (written atomically)
+    model.zip            the final model (written atomically, with model.zip.sha256)
+    vecnormalize.pkl     VecNormalize statistics, when the run normalises (with its .sha256)
     train_config.json    the TrainConfig, the resolved env configs and library versions
     eval_episodes.json   the evaluation manifest used (replayable with `read_manifest`)
     train_stats.json     timesteps, wall time of learn() and env steps/s
     logs/progress.csv    SB3's logger (plus TensorBoard event files when tensorboard is installed)
+    logs/episodes.csv    one row per finished training episode (`agents.callbacks.EpisodeLogCallback`)
     eval/evaluations.npz, best/best_model.zip, checkpoints/model_<steps>_steps.zip
 
 Default train / eval split (`predictors.data.catalog.scene_split`): the embedded scene trains on

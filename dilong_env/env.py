@@ -65,7 +65,7 @@ class EpisodeState:
     log: PositionLog  # every agent's position at each step (online histories, render tails)
     lut: np.ndarray  # (A,) scratch index map, kept all -1
     forecast_lookup: np.ndarray  # (A,) row of each agent in ``forecast``, -1 if none
-    agents: AgentState = field(default=None)  # type: ignore[assignment]  # present agents, set at start
+    agents: AgentState  # the agents present now
     #: m left to the goal as progress counts them (straight or along the path); under path
     #: guidance also the observation's goal distance
     distance_left: float = 0.0
@@ -275,6 +275,7 @@ class DiLongCrowdEnv(gym.Env):
             crowd = ReactiveCrowd(replay, rc, assets.obstacle_segments)
             crowd.reset(episode.start_time, exclude=exclude)
         n_agents = len(replay.agent_ids)
+        agents = crowd.state() if crowd is not None else replay.state(episode.start_time, exclude=exclude)
         state = EpisodeState(
             episode=episode,
             assets=assets,
@@ -293,11 +294,11 @@ class DiLongCrowdEnv(gym.Env):
             log=PositionLog(int(np.ceil(episode.time_limit / self.dt)) + 2, n_agents),
             lut=np.full(n_agents, -1, np.int64),
             forecast_lookup=np.full(n_agents, -1, np.int64),
+            agents=agents,
             robot_path=[start.copy()],
         )
         state.distance_left = self._progress_distance(state)
-        state.agents = crowd.state() if crowd is not None else replay.state(state.t, exclude=exclude)
-        state.log.record(0, *state.agents[:2])
+        state.log.record(0, *agents[:2])
         return state
 
     @property

@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
+from test_env import _assert_same
 
 from agents.vec_env import BatchedSubprocVecEnv
 
@@ -30,28 +31,13 @@ def _rollout(venv, steps: int) -> list:
     return out
 
 
-def _equal(a, b) -> None:
-    if isinstance(a, dict):
-        assert a.keys() == b.keys()
-        for k in a:
-            _equal(a[k], b[k])
-    elif isinstance(a, tuple | list):
-        assert len(a) == len(b)
-        for x, y in zip(a, b, strict=True):
-            _equal(x, y)
-    elif isinstance(a, np.ndarray):
-        np.testing.assert_array_equal(a, b)
-    else:
-        assert a == b
-
-
 def test_three_workers_step_five_envs_exactly_as_one_process() -> None:
     batched = BatchedSubprocVecEnv(_fns(5), n_workers=3, start_method="fork")
     try:
         dummy = DummyVecEnv(_fns(5))
         # 8 s episodes at 5 Hz end within the rollout, so auto-resets are compared too
         steps = 45
-        _equal(_rollout(batched, steps), _rollout(dummy, steps))
+        _assert_same(_rollout(batched, steps), _rollout(dummy, steps))
         assert batched.get_attr("dt") == [0.2] * 5
         assert batched.env_method("goal_action", indices=[1, 4])[0].shape == (2,)
         assert batched.env_is_wrapped(gym.Wrapper) == dummy.env_is_wrapped(gym.Wrapper)
