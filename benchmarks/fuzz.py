@@ -1434,7 +1434,7 @@ ENV_GRID: dict[str, tuple[Any, ...]] = {
     "predictor": ("none", "cv", "cv-sampled", "linear", "oracle"),
     "action": ("holonomic", "unicycle"),
     "observation": ("forecast", "kinematics"),
-    "frame": ("world", "robot"),
+    "frame": ("world", "robot", "goal"),
     "guidance": ("direct", "path"),
     "setting": ("long", "short"),
     "protocol": ("replace", "random"),

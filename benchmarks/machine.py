@@ -103,12 +103,16 @@ def publish(out: Path, name: str, payload: dict[str, Any], markdown: str) -> Pat
 
 
 def save_figure(fig: Any, path: Path) -> None:
-    """A matplotlib figure as a PNG (tight layout, 110 dpi), written atomically, then closed."""
+    """A matplotlib figure as a PNG (tight layout, 110 dpi), written atomically, then closed.
+
+    ``bbox_inches="tight"`` grows the canvas to whatever the titles, labels and legends need, so
+    none is cut at the figure's edge.
+    """
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight")
     plt.close(fig)
 
 

@@ -147,21 +147,44 @@ def markdown(payload: dict) -> str:
 
 
 def plot(records: list[dict], path: Path) -> None:
+    """FDE bars, one panel per dataset and setting stacked vertically so long method names keep
+    their room; measured rows in blue with the seed spread as error bars, quoted ones in grey,
+    each bar labelled with its value."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     groups = list(dict.fromkeys((r["dataset"], r["setting"]) for r in records))
-    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 3.5), squeeze=False)
-    for ax, key in zip(axes[0], groups, strict=True):
+    sizes = [sum((r["dataset"], r["setting"]) == key for r in records) for key in groups]
+    fig, axes = plt.subplots(
+        len(groups), 1, figsize=(9.5, 1.2 + 0.34 * sum(sizes) + 0.9 * len(groups)), squeeze=False,
+        gridspec_kw={"height_ratios": sizes},
+    )  # fmt: skip
+    for ax, key in zip(axes[:, 0], groups, strict=True):
         rows = [r for r in records if (r["dataset"], r["setting"]) == key]
         colours = ["#bbbbbb" if r["quoted"] else "#3b78c4" for r in rows]
-        ax.barh([r["method"] for r in rows], [r["fde"] for r in rows], color=colours,
-                xerr=[r.get("fde_std") or 0 for r in rows])  # fmt: skip
+        errors = [0.0 if r["quoted"] else (r.get("fde_std") or 0.0) for r in rows]
+        bars = ax.barh([r["method"] for r in rows], [r["fde"] for r in rows], color=colours)
+        spread = [i for i, e in enumerate(errors) if e > 0]  # no zero-width caps on single runs
+        if spread:
+            ax.errorbar([rows[i]["fde"] for i in spread], spread, xerr=[errors[i] for i in spread],
+                        fmt="none", ecolor="black", elinewidth=1, capsize=3)  # fmt: skip
+        top = max(r["fde"] + e for r, e in zip(rows, errors, strict=True))
+        for bar, r, e in zip(bars, rows, errors, strict=True):
+            ax.text(r["fde"] + e + top * 0.01, bar.get_y() + bar.get_height() / 2, f"{r['fde']:.1f}",
+                    va="center", fontsize=8)  # fmt: skip
+        ax.set_xlim(0, top * 1.12)
         ax.invert_yaxis()
-        ax.set_xlabel(f"FDE, best of 20 ({rows[0]['unit']})")
-        ax.set_title(f"{key[0]} {key[1]}-term (grey: quoted)")
+        ax.tick_params(axis="y", labelsize=8.5)
+        ax.set_xlabel(f"FDE, best of {rows[0].get('samples', 20)} samples ({rows[0]['unit']}); lower is better")
+        ax.set_title(f"{key[0].upper()} {key[1]}-term test", loc="left", fontsize=11)
+    axes[0, 0].legend(
+        handles=[Patch(color="#3b78c4", label="measured here (bar: mean, line: std over seeds)"),
+                 Patch(color="#bbbbbb", label="quoted from the papers")],
+        loc="lower right", fontsize=8, framealpha=0.9,
+    )  # fmt: skip
     save_figure(fig, path)
 
 

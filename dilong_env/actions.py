@@ -59,20 +59,39 @@ class HolonomicAction(_ActionType):
     """(vx, vy) in [-1, 1]^2, scaled by ``max_speed`` (norm capped).
 
     In the observation's frame: world axes with ``frame="world"``, the robot's heading frame
-    (x forward) with ``frame="robot"``, so a policy never needs a quantity it cannot observe.
+    (x forward) with ``frame="robot"``, x toward the observed goal with ``frame="goal"``, so a
+    policy never needs a quantity it cannot observe.
     """
 
     def __init__(self, cfg: dict, frame: str = "world"):
         super().__init__(cfg)
         self.frame = frame
 
+    def _angle(self, heading: float, frame_angle: float | None) -> float:
+        """World angle of the action frame's x axis (see `dilong_env.observations.frame_angle`)."""
+        if frame_angle is not None:
+            return float(frame_angle)
+        if self.frame == "goal":
+            raise ValueError("a holonomic action in the goal frame needs the frame's angle (frame_angle)")
+        return float(heading)
+
     def command(
-        self, action: np.ndarray, velocity: np.ndarray, heading: float, dt: float
+        self,
+        action: np.ndarray,
+        velocity: np.ndarray,
+        heading: float,
+        dt: float,
+        frame_angle: float | None = None,
     ) -> tuple[np.ndarray, float]:
-        """(new world velocity, new heading): heading follows the motion direction."""
+        """(new world velocity, new heading): heading follows the motion direction.
+
+        ``frame_angle`` is the world angle of the observation frame's x axis (None: the heading,
+        which is what the robot frame needs; the goal frame must pass it).
+        """
         target = _checked(action) * self.max_speed
-        if self.frame == "robot":
-            c, s = np.cos(heading), np.sin(heading)
+        if self.frame != "world":
+            angle = self._angle(heading, frame_angle)
+            c, s = np.cos(angle), np.sin(angle)
             target = np.array([c * target[0] - s * target[1], s * target[0] + c * target[1]])
         speed = float(np.hypot(*target))
         if speed > self.max_speed:
@@ -86,14 +105,17 @@ class HolonomicAction(_ActionType):
         new_heading = float(np.arctan2(v[1], v[0])) if np.hypot(*v) > 1e-3 else heading
         return v, new_heading
 
-    def scripted(self, direction: np.ndarray, speed: float, heading: float) -> np.ndarray:
+    def scripted(
+        self, direction: np.ndarray, speed: float, heading: float, frame_angle: float | None = None
+    ) -> np.ndarray:
         """The action that asks for ``speed`` m/s along the world ``direction``."""
         d = np.asarray(direction, dtype=np.float64)
         n = float(np.hypot(*d))
         if n < 1e-9:
             return np.zeros(2, np.float32)
-        if self.frame == "robot":
-            c, s = np.cos(heading), np.sin(heading)
+        if self.frame != "world":
+            angle = self._angle(heading, frame_angle)
+            c, s = np.cos(angle), np.sin(angle)
             d = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
         return (d / n * min(speed, self.max_speed) / self.max_speed).astype(np.float32)
 
@@ -107,8 +129,15 @@ class UnicycleAction(_ActionType):
         self.allow_reverse = bool(cfg["allow_reverse"])
 
     def command(
-        self, action: np.ndarray, velocity: np.ndarray, heading: float, dt: float
+        self,
+        action: np.ndarray,
+        velocity: np.ndarray,
+        heading: float,
+        dt: float,
+        frame_angle: float | None = None,
     ) -> tuple[np.ndarray, float]:
+        """(new world velocity, new heading); ``frame_angle`` is unused: (v, omega) is relative to the
+        heading in every observation frame."""
         a = _checked(action)
         current = float(np.dot(velocity, [np.cos(heading), np.sin(heading)]))
         low = -self.max_speed if self.allow_reverse else 0.0
@@ -117,7 +146,9 @@ class UnicycleAction(_ActionType):
         new_heading = float((heading + a[1] * self.max_omega * dt + np.pi) % (2 * np.pi) - np.pi)
         return v * np.array([np.cos(new_heading), np.sin(new_heading)]), new_heading
 
-    def scripted(self, direction: np.ndarray, speed: float, heading: float) -> np.ndarray:
+    def scripted(
+        self, direction: np.ndarray, speed: float, heading: float, frame_angle: float | None = None
+    ) -> np.ndarray:
         """Turn toward ``direction`` (proportional, saturated) and drive at ``speed`` when roughly aligned."""
         d = np.asarray(direction, dtype=np.float64)
         if float(np.hypot(*d)) < 1e-9:

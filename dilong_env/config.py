@@ -40,7 +40,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "n_agents": 8,  # N nearest agents observed (zero-padded and masked)
         "samples": 5,  # S forecast samples per agent in the observation
         "horizon_steps": 30,  # H forecast steps in the observation (<= predictor's K_f)
-        "frame": "world",  # "world": world axes centred on the robot; "robot": rotated by heading
+        "frame": "world",  # "world": world axes centred on the robot; "robot": rotated by heading;
+        # "goal": x toward the observed goal (the waypoint with path guidance), as CrowdNav's rotate()
         "max_distance": 20.0,  # m, agents farther than this are not observed
         "n_rays": 32,  # range-scan rays to static obstacles and walls (0: no "obstacles" key)
         "ray_range": 5.0,  # m, the scan's reach (ranges are capped here)
@@ -95,7 +96,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "mode": ("replay", "reactive"),
     "action.type": ("holonomic", "unicycle"),
     "observation.type": ("forecast", "kinematics"),
-    "observation.frame": ("world", "robot"),
+    "observation.frame": ("world", "robot", "goal"),
     "guidance.type": ("direct", "path"),
     "forecast.setting": ("long", "short"),
     "episode.protocol": ("replace", "random"),

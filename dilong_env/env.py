@@ -32,7 +32,7 @@ from dilong_env.episodes import (
 )
 from dilong_env.forecasting import ForecastSet, PositionLog, online_history, select_forecasts
 from dilong_env.guidance import Route
-from dilong_env.observations import ObservationInputs, make_observation_type
+from dilong_env.observations import ObservationInputs, frame_angle, make_observation_type
 from dilong_env.replay import ReactiveConfig, ReactiveCrowd, kinematic_bodies
 from dilong_env.rewards import expected_intrusions, reward_components
 from dilong_env.scene_assets import SceneAssetCache, SceneAssets, SceneAssetSpec
@@ -349,7 +349,9 @@ class DiLongCrowdEnv(gym.Env):
         """Move the agents and the robot one policy step; the robot's contacts during it."""
         s = self._state
         a = s.assets
-        cmd_vel, heading = self.action_type.command(action, s.robot_vel, s.heading, self.dt)
+        cmd_vel, heading = self.action_type.command(
+            action, s.robot_vel, s.heading, self.dt, frame_angle=self._frame_angle()
+        )
         t1 = s.t + self.dt
         if s.crowd is None:
             nxt = a.replay.state(t1, exclude=s.exclude)
@@ -518,19 +520,21 @@ class DiLongCrowdEnv(gym.Env):
             and self.config["observation"]["type"] == "forecast"
         ):
             forecasts, weights = self._forecasts_for(idx, pos, vel)
-        frame_heading = s.heading if self.config["observation"]["frame"] == "robot" else 0.0
+        target = self._target()
+        angle = self._frame_angle(target)
         inputs = ObservationInputs(
             robot_position=s.robot_pos,
             robot_velocity=s.robot_vel,
             robot_heading=s.heading,
-            goal=self._target(),
+            goal=target,
             agent_positions=pos,
             agent_velocities=vel,
             agent_classes=s.assets.class_index[idx],
             forecasts=forecasts,
             forecast_weights=weights,
             goal_distance=None if s.route is None else s.distance_left,
-            ranges=s.assets.scanner.scan(s.robot_pos, frame_heading),
+            ranges=s.assets.scanner.scan(s.robot_pos, angle),
+            frame_angle=angle,
         )
         return self.observation_type.build(inputs)
 
@@ -550,7 +554,22 @@ class DiLongCrowdEnv(gym.Env):
         """Drive straight at the observed goal (the path waypoint with path guidance), preferred speed."""
         s = self._state
         speed = self.config["robot"]["preferred_speed"] if speed is None else speed
-        return self.action_type.scripted(self._target() - s.robot_pos, speed, s.heading)
+        target = self._target()
+        return self.action_type.scripted(
+            target - s.robot_pos, speed, s.heading, frame_angle=self._frame_angle(target)
+        )
+
+    def _frame_angle(self, target: np.ndarray | None = None) -> float:
+        """World angle of the observation frame's x axis now (``target``: the observed goal, if known).
+
+        The action of a step is read in the frame of the observation it answers: nothing moves
+        between `_observe` and the next `_simulate`, so both compute the same angle.
+        """
+        s = self._state
+        frame = self.config["observation"]["frame"]
+        if frame == "goal" and target is None:
+            target = self._target()
+        return frame_angle(frame, s.heading, s.robot_pos, s.goal if target is None else target)
 
     def _target(self) -> np.ndarray:
         """Where the observation says to head: the goal, or the path's waypoint with path guidance."""

@@ -19,8 +19,12 @@ images) in a Dict space, so every key is 1-D; the logical shape below is recover
 
 The N nearest agents within ``max_distance`` are observed, nearest first. With ``frame:
 "robot"`` every vector is rotated into the robot's heading frame (x forward, y to the right in
-the y-down world); with ``"world"`` the axes are the scene's. ``kinematics`` is the same without
-the two forecast keys.
+the y-down world); with ``"goal"`` into the frame whose x axis points at the observed goal (the
+path's waypoint with path guidance), CrowdNav's robot-centric rotation: the goal offset is then
+(d, 0) and the heading is relative to the goal direction, so "drive at the goal" is one constant
+action whatever the scene's geometry; with ``"world"`` the axes are the scene's. Holonomic
+actions are read in the same frame (`frame_angle` gives its angle). ``kinematics`` is the same
+without the two forecast keys.
 """
 
 from __future__ import annotations
@@ -52,6 +56,18 @@ class ObservationInputs:
     forecast_weights: np.ndarray | None  # (n, S)
     ranges: np.ndarray | None = None  # (R,) range scan, m
     goal_distance: float | None = None  # m left to the goal (path guidance); None = |goal - robot|
+    frame_angle: float = 0.0  # rad, world angle of the observation frame's x axis (`frame_angle`)
+
+
+def frame_angle(frame: str, heading: float, robot_position: np.ndarray, goal: np.ndarray) -> float:
+    """World angle (rad) of the x axis of an observation ``frame``: 0 for "world", the heading for
+    "robot", the direction from the robot to the observed goal for "goal" (0 when they coincide)."""
+    if frame == "robot":
+        return float(heading)
+    if frame == "goal":
+        dx, dy = float(goal[0] - robot_position[0]), float(goal[1] - robot_position[1])
+        return float(np.arctan2(dy, dx)) if dx * dx + dy * dy > 1e-18 else 0.0
+    return 0.0
 
 
 class KinematicsObservation:
@@ -106,17 +122,21 @@ class KinematicsObservation:
         """The observation (flat arrays, see the module docstring)."""
         return {k: v.reshape(-1) for k, v in self._build(x).items()}
 
-    def _to_frame(self, v: np.ndarray, heading: float) -> np.ndarray:
-        """World vectors (..., 2) in the observation frame (a no-op for the world frame)."""
+    def _to_frame(self, v: np.ndarray, angle: float) -> np.ndarray:
+        """World vectors (..., 2) in the observation frame, whose x axis is at world ``angle``
+        (a no-op for the world frame)."""
         if self.frame == "world":
             return v
-        return v @ self._rotation(heading).T
+        return v @ self._rotation(angle).T
 
     def _build(self, x: ObservationInputs) -> dict[str, np.ndarray]:
         # np.minimum/np.maximum rather than np.clip: a fraction of its call overhead at these sizes
-        goal = self._to_frame(x.goal - x.robot_position, x.robot_heading)
-        vel = self._to_frame(x.robot_velocity, x.robot_heading)
-        heading = x.robot_heading if self.frame == "world" else 0.0
+        angle = x.frame_angle
+        goal = self._to_frame(x.goal - x.robot_position, angle)
+        vel = self._to_frame(x.robot_velocity, angle)
+        heading = (x.robot_heading - angle + np.pi) % (2 * np.pi) - np.pi if self.frame == "goal" else 0.0
+        if self.frame == "world":
+            heading = x.robot_heading
         robot = np.empty(7, np.float32)
         robot[0:2] = goal
         robot[2] = (
@@ -131,8 +151,8 @@ class KinematicsObservation:
         agents = np.zeros((self.n_agents, 4 + N_CLASSES), np.float32)
         mask = np.zeros(self.n_agents, np.float32)
         if n:
-            agents[:n, 0:2] = self._to_frame(x.agent_positions - x.robot_position, x.robot_heading)
-            agents[:n, 2:4] = self._to_frame(x.agent_velocities, x.robot_heading)
+            agents[:n, 0:2] = self._to_frame(x.agent_positions - x.robot_position, angle)
+            agents[:n, 2:4] = self._to_frame(x.agent_velocities, angle)
             np.minimum(
                 np.maximum(agents[:n, 0:2], -POSITION_BOUND, out=agents[:n, 0:2]),
                 POSITION_BOUND,
@@ -175,7 +195,7 @@ class ForecastObservation(KinematicsObservation):
         if n and x.forecasts is not None:
             view = fc[:n]
             view[...] = self._to_frame(
-                x.forecasts[:, : self.samples, : self.horizon] - x.robot_position, x.robot_heading
+                x.forecasts[:, : self.samples, : self.horizon] - x.robot_position, x.frame_angle
             )
             np.minimum(np.maximum(view, -POSITION_BOUND, out=view), POSITION_BOUND, out=view)
             if x.forecast_weights is not None:

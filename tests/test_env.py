@@ -372,3 +372,55 @@ def test_forecast_cache_keys_on_the_predictors_weights(tmp_path: Path) -> None:
     Weighted.cache_identity = "weights-2"
     DiLongCrowdEnv(config=cfg).reset(seed=0)
     assert len(set(tmp_path.glob("forecasts-*"))) == 2
+
+
+@pytest.mark.parametrize("guidance", ["direct", "path"])
+def test_goal_frame_is_the_world_observation_rotated_toward_the_goal(guidance: str) -> None:
+    """The goal frame (CrowdNav's rotation) is the world frame turned so x points at the observed
+    goal: the goal offset is (d, 0), distances and forecasts are rotated alike, and the holonomic
+    action is read in it, so the constant action (1, 0) drives at the goal and the goal planner
+    follows the same trajectory in both frames."""
+    from agents.planners import GoalPolicy
+
+    base = {**FAST, "guidance": {"type": guidance}}
+    runs = {}
+    for frame in ("world", "goal"):
+        env = DiLongCrowdEnv(config={**base, "observation": {"frame": frame}})
+        obs, _ = env.reset(seed=4)
+        policy = GoalPolicy()
+        policy.reset(env)
+        observations, positions = [obs], [env.episode_state.robot_pos.copy()]
+        for _ in range(25):
+            obs, _, term, trunc, _ = env.step(policy.act(obs, env))
+            observations.append(obs)
+            positions.append(env.episode_state.robot_pos.copy())
+            if term or trunc:
+                break
+        runs[frame] = observations, np.array(positions)
+    (world_obs, world_path), (goal_obs, goal_path) = runs["world"], runs["goal"]
+    np.testing.assert_allclose(goal_path, world_path, atol=1e-6)
+    for w, g in zip(world_obs, goal_obs, strict=True):
+        d = float(np.hypot(*w["robot"][0:2]))
+        np.testing.assert_allclose(g["robot"][0:3], [d, 0.0, w["robot"][2]], atol=1e-4)
+        # one rotation for every vector: the angle that takes the world goal offset onto +x
+        angle = np.arctan2(w["robot"][1], w["robot"][0])
+        rot = np.array([[np.cos(angle), np.sin(angle)], [-np.sin(angle), np.cos(angle)]])
+        np.testing.assert_allclose(g["robot"][3:5], rot @ w["robot"][3:5], atol=1e-4)
+        agents_w, agents_g = w["agents"].reshape(8, -1), g["agents"].reshape(8, -1)
+        np.testing.assert_allclose(agents_g[:, 0:2], agents_w[:, 0:2] @ rot.T, atol=1e-3)
+        np.testing.assert_array_equal(agents_g[:, 4:], agents_w[:, 4:])
+        np.testing.assert_allclose(
+            g["forecast"].reshape(-1, 2), w["forecast"].reshape(-1, 2) @ rot.T, atol=1e-3
+        )
+        np.testing.assert_array_equal(g["agents_mask"], w["agents_mask"])
+    # the constant action "full speed along x" heads straight at the goal in the goal frame: the
+    # velocity stays on the frame's x axis and the goal comes nearer by the distance driven
+    env = DiLongCrowdEnv(config={**FAST, "observation": {"frame": "goal"}})
+    _, info = env.reset(seed=4)
+    start, driven = info["goal_distance"], 0.0
+    for _ in range(3):
+        obs, _, term, _, info = env.step(np.array([1.0, 0.0], np.float32))
+        assert not term
+        driven += float(np.hypot(*env.episode_state.robot_vel)) * env.dt
+        assert obs["robot"][3] > 0.3 and abs(obs["robot"][4]) < 1e-6
+    assert info["goal_distance"] == pytest.approx(start - driven, abs=1e-6)

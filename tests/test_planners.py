@@ -99,8 +99,10 @@ def run(env: DiLongCrowdEnv, policy: Policy, episode: Episode | None = None, see
         {"action": {"type": "unicycle"}},
         {"predictor": "none", "observation": {"type": "kinematics"}},
         {"observation": {"frame": "robot"}, "action": {"type": "unicycle"}},
+        {"observation": {"frame": "goal"}},
+        {"observation": {"frame": "goal"}, "action": {"type": "unicycle"}},
     ],
-    ids=["holonomic", "unicycle", "kinematics", "robot-frame-unicycle"],
+    ids=["holonomic", "unicycle", "kinematics", "robot-frame-unicycle", "goal-frame", "goal-frame-unicycle"],
 )
 def test_every_policy_returns_valid_actions(name: str, config: dict) -> None:
     env = DiLongCrowdEnv(config={**FAST, **config})
