@@ -178,7 +178,8 @@ def plot(records: list[dict], path: Path) -> None:
         ax.set_xlim(0, top * 1.12)
         ax.invert_yaxis()
         ax.tick_params(axis="y", labelsize=8.5)
-        ax.set_xlabel(f"FDE, best of {rows[0].get('samples', 20)} samples ({rows[0]['unit']}); lower is better")
+        samples, unit = rows[0].get("samples", 20), rows[0]["unit"]
+        ax.set_xlabel(f"FDE, best of {samples} samples ({unit}); lower is better")
         ax.set_title(f"{key[0].upper()} {key[1]}-term test", loc="left", fontsize=11)
     axes[0, 0].legend(
         handles=[Patch(color="#3b78c4", label="measured here (bar: mean, line: std over seeds)"),
