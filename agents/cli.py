@@ -52,7 +52,7 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
         run_episodes,
         write_episode_results,
     )
-    from agents.policies import resolve_policy
+    from agents.policies import resolve_policy, trained_policy_path
     from dilong_env.env import DiLongCrowdEnv
     from dilong_env.episodes import read_manifest
 
@@ -60,6 +60,13 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
     episodes = read_manifest(args.episodes)
     scenes = sorted({e.scene for e in episodes})
     policy = resolve_policy(args.policy)
+    trained = trained_policy_path(args.policy)
+    if args.forecast is None:
+        # a trained policy is evaluated with the forecasts it was trained on unless told otherwise
+        from agents.sb3_policy import trained_run_config
+
+        run = trained_run_config(trained) if trained is not None else None
+        args.forecast = (run or {}).get("forecast", "cv")
     config = eval_env_config(
         episodes,
         args.forecast,
@@ -67,7 +74,7 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
         mode=args.mode,
         checkpoint=args.checkpoint,
         overrides=json_object(args.env_config, "--env-config", '{"mode": "reactive"}'),
-        trained_policy=args.policy if hasattr(policy, "model") else None,
+        trained_policy=trained,
     )
     env = DiLongCrowdEnv(config=config)
     records = run_episodes(env, policy, episodes, seed=args.seed, progress=not args.quiet)
@@ -133,9 +140,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p = agent.add_parser(
         "eval", help="run a policy on a fixed episode manifest; per-episode JSONL + aggregate"
     )
-    p.add_argument("--policy", required=True, help="goal, social-force, forecast-mpc or a trained model .zip")
     p.add_argument(
-        "--forecast", choices=["none", "cv", "cv-sampled", "linear", "oracle", "dilong"], default="cv"
+        "--policy",
+        required=True,
+        help="goal, social-force, forecast-mpc, a shipped trained policy (see README: Agents), a trained "
+        "run folder or model .zip",
+    )
+    p.add_argument(
+        "--forecast",
+        choices=["none", "cv", "cv-sampled", "linear", "oracle", "dilong"],
+        default=None,
+        help="predictor of the observed forecasts (default: a trained policy's own, else cv)",
     )
     p.add_argument("--checkpoint", type=Path, default=None, help="Di-Long checkpoint for --forecast dilong")
     p.add_argument(

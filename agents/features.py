@@ -12,7 +12,8 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
        summed over S with forecast_weights -----/
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
     (joint=True: each agent's row also carries the robot state, relative velocity, distance and
-     the time and distance of closest approach at constant velocities)
+     the time and distance of closest approach at constant velocities, the two distances also in
+     metres capped at 5 m so the range where collisions are decided spans inputs of order 1)
     e -> masked mean over agents (B, agent_dim), masked max over agents (B, agent_dim)
     [r, mean, max, n_agents / N, o] -> Linear + ReLU -> features (B, features_dim)
 
@@ -41,8 +42,13 @@ from torch import nn
 
 ROBOT_DIM = 7  # goal offset (2), goal distance, velocity (2), cos/sin heading
 #: Per-agent joint features (``joint=True``): relative velocity (2), distance, closest-approach
-#: time and distance, and the robot's own state (ROBOT_DIM) beside each agent.
-JOINT_DIM = 5 + ROBOT_DIM
+#: time and distance, the distance and the closest approach again in metres capped at
+#: `NEAR_RANGE_M`, and the robot's own state (ROBOT_DIM) beside each agent.
+JOINT_DIM = 7 + ROBOT_DIM
+#: Metres up to which the near-range copies of distance and closest approach resolve: inputs of
+#: order 1 across the 0-5 m where collisions are decided (divided by ``distance_scale`` the same
+#: range spans 0-0.5, too fine a difference for the encoder to learn avoidance from quickly).
+NEAR_RANGE_M = 5.0
 REQUIRED_KEYS = ("robot", "agents", "agents_mask")
 FORECAST_KEYS = ("forecast", "forecast_weights")
 OBSTACLE_KEY = "obstacles"
@@ -148,12 +154,15 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         t_star = (-(pos * rel_vel).sum(-1) / speed2).clamp(0.0, self.horizon_s)
         closest = (pos + rel_vel * t_star[..., None]).norm(dim=-1)
         context = robot[:, None, :].expand(-1, n, -1)
+        distance = pos.norm(dim=-1, keepdim=True)
         return th.cat(
             [
                 rel_vel,
-                pos.norm(dim=-1, keepdim=True) / self.distance_scale,
+                distance / self.distance_scale,
                 (t_star / self.horizon_s)[..., None],
                 closest[..., None] / self.distance_scale,
+                distance.clamp(max=NEAR_RANGE_M),
+                closest[..., None].clamp(max=NEAR_RANGE_M),
                 context,
             ],
             dim=-1,

@@ -101,11 +101,41 @@ def trained_run_config(path: str | Path) -> dict[str, Any] | None:
     return None if run is None else run.get("config")
 
 
+#: The env settings a trained policy's inputs and outputs mean something in: an eval env must share
+#: them (the observation layout and frame, the action type and limits, the guidance, the step rate).
+TRAINED_ENV_SECTIONS = ("observation", "action", "guidance")
+TRAINED_ENV_KEYS = ("policy_hz",)
+
+
 def trained_env_overrides(path: str | Path) -> dict[str, Any]:
     """The observation, action and guidance overrides a trained model's run used (so eval envs match it)."""
     run = _run_config(_model_path(path)) or {}
     trained = run.get("config", {}).get("env_config", {})
-    return {k: v for k, v in trained.items() if k in ("observation", "action", "guidance")}
+    return {k: v for k, v in trained.items() if k in TRAINED_ENV_SECTIONS}
+
+
+def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out |= _flat(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def env_mismatch(trained_env: dict[str, Any] | None, env_config: dict[str, Any]) -> str | None:
+    """The first setting of `TRAINED_ENV_SECTIONS` / `TRAINED_ENV_KEYS` where an env differs from
+    the env a policy was trained in, as ``"key: trained X, env Y"``; None when they agree (or the
+    run did not record its env)."""
+    if not trained_env:
+        return None
+    picked = {k: trained_env[k] for k in (*TRAINED_ENV_SECTIONS, *TRAINED_ENV_KEYS) if k in trained_env}
+    now = _flat({k: env_config.get(k) for k in picked})
+    for key, value in _flat(picked).items():
+        if key in now and now[key] != value:
+            return f"{key}: trained {value!r}, env {now[key]!r}"
+    return None
 
 
 def load_policy(path: str | Path, device: str = "auto") -> BaseAlgorithm:
@@ -191,10 +221,14 @@ class SB3Policy:
         residual: str | None = None,
         residual_scale: float = 1.0,
         normalization: VecNormalize | None = None,
+        trained_env: dict[str, Any] | None = None,
     ):
         self.model = model
         self.normalization = normalization
         self.name = name
+        #: the full env config of the training run (None if unknown): `reset` refuses an env whose
+        #: observation, action or guidance settings differ, which shapes alone would not reveal
+        self.trained_env = trained_env
         self.deterministic = deterministic
         self.keys = list(model.observation_space.spaces)
         # a residual policy's output is a correction to this planner's action (agents.residual)
@@ -215,6 +249,7 @@ class SB3Policy:
             residual=config.get("residual"),
             residual_scale=config.get("residual_scale", 1.0),
             normalization=load_normalization(model_path, model, run),
+            trained_env=run.get("env_config") if run else None,
         )
 
     def reset(self, env: gym.Env) -> None:
@@ -227,6 +262,13 @@ class SB3Policy:
             expected = {k: self.model.observation_space[k].shape for k in wrong}
             given = {k: space[k].shape for k in space}
             raise ValueError(f"policy {self.name!r} expects observation shapes {expected}; env gives {given}")
+        env_config = getattr(getattr(env, "unwrapped", env), "config", None)
+        differs = env_mismatch(self.trained_env, env_config) if isinstance(env_config, dict) else None
+        if differs:
+            raise ValueError(
+                f"policy {self.name!r} was trained in another env setting ({differs}); evaluate it with its "
+                "training run's observation, action and guidance settings (dilong agent eval applies them)"
+            )
         if self.residual is not None:
             self.residual.reset(env)
 

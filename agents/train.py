@@ -84,6 +84,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
         "verbose": config.verbose,
     }
     if config.algo == "ppo":
+        policy_kwargs["share_features_extractor"] = config.share_features_extractor
         return PPO(
             "MultiInputPolicy",
             env,

@@ -63,6 +63,9 @@ class TrainConfig:
     # (agents.features: the encoder cannot tell a collision course without the robot's velocity)
     joint_features: bool = True
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
+    # PPO: one features extractor for the policy and the value function (SB3's default), or one
+    # each, so the value loss (collisions are hard to predict) does not reshape the policy's features
+    share_features_extractor: bool = True
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (in [-1, 1] action units)
     # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
     # env steps per round (extra to total_steps), DAgger rounds after plain cloning, fit epochs

@@ -84,6 +84,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "collision": -10.0,  # on the first contact with an agent or obstacle
         "discomfort": -0.5,  # per second spent closer than discomfort_distance to a pedestrian
         "discomfort_distance": 0.5,  # m, surface-to-surface
+        # per second x (1 - gap / proximity_distance) while the nearest pedestrian's surface is
+        # closer than proximity_distance: a penalty that grows as the gap shrinks (CrowdNav's
+        # discomfort shape), so being nearer is always worse; 0 = off
+        "proximity": 0.0,
+        "proximity_distance": 1.0,  # m, surface-to-surface
         "time": -0.05,  # per second
         "forecast_intrusion": 0.0,  # per second times the share of forecast samples within intrusion_radius
         "intrusion_radius": 0.6,  # m, around the robot, at the forecast's next step
@@ -168,6 +173,7 @@ def validate_config(config: Mapping[str, Any]) -> None:
         "episode.time_limit_factor",
         "episode.max_time",
         "reward.discomfort_distance",
+        "reward.proximity_distance",
         "reward.intrusion_radius",
         "reactive.trigger_distance",
         "reactive.release_distance",

@@ -79,6 +79,9 @@ class EpisodeState:
     seen: set[int] = field(default_factory=set)  # agents present at the start are new too
     distances: np.ndarray | None = None  # robot -> present agents, of step ``distances_step``
     distances_step: int = -1
+    #: world angle of the last observation's frame (`dilong_env.observations.frame_angle`): the
+    #: frame the next action is read in
+    frame_angle: float = 0.0
 
 
 class DiLongCrowdEnv(gym.Env):
@@ -350,7 +353,7 @@ class DiLongCrowdEnv(gym.Env):
         s = self._state
         a = s.assets
         cmd_vel, heading = self.action_type.command(
-            action, s.robot_vel, s.heading, self.dt, frame_angle=self._frame_angle()
+            action, s.robot_vel, s.heading, self.dt, frame_angle=s.frame_angle
         )
         t1 = s.t + self.dt
         if s.crowd is None:
@@ -521,7 +524,7 @@ class DiLongCrowdEnv(gym.Env):
         ):
             forecasts, weights = self._forecasts_for(idx, pos, vel)
         target = self._target()
-        angle = self._frame_angle(target)
+        angle = s.frame_angle = self._frame_angle(target)
         inputs = ObservationInputs(
             robot_position=s.robot_pos,
             robot_velocity=s.robot_vel,
@@ -559,17 +562,10 @@ class DiLongCrowdEnv(gym.Env):
             target - s.robot_pos, speed, s.heading, frame_angle=self._frame_angle(target)
         )
 
-    def _frame_angle(self, target: np.ndarray | None = None) -> float:
-        """World angle of the observation frame's x axis now (``target``: the observed goal, if known).
-
-        The action of a step is read in the frame of the observation it answers: nothing moves
-        between `_observe` and the next `_simulate`, so both compute the same angle.
-        """
+    def _frame_angle(self, target: np.ndarray) -> float:
+        """World angle of the observation frame's x axis now (``target``: the observed goal)."""
         s = self._state
-        frame = self.config["observation"]["frame"]
-        if frame == "goal" and target is None:
-            target = self._target()
-        return frame_angle(frame, s.heading, s.robot_pos, s.goal if target is None else target)
+        return frame_angle(self.config["observation"]["frame"], s.heading, s.robot_pos, target)
 
     def _target(self) -> np.ndarray:
         """Where the observation says to head: the goal, or the path's waypoint with path guidance."""

@@ -4,6 +4,8 @@
 - ``goal``: weight once, on reaching the goal;
 - ``collision``: weight once, on the first contact with any agent or obstacle;
 - ``discomfort``: weight x seconds spent with a pedestrian's surface closer than ``discomfort_distance``;
+- ``proximity``: weight x seconds x (1 - gap / ``proximity_distance``) while the nearest
+  pedestrian's surface is within ``proximity_distance`` (graded: nearer is always worse);
 - ``time``: weight x seconds (a small negative weight asks for speed);
 - ``forecast_intrusion``: weight x seconds x expected number of agents predicted within
   ``intrusion_radius`` of the robot at the forecast's next step (per agent, the share of its
@@ -30,6 +32,9 @@ def reward_components(
         "goal": cfg["goal"] if reached_goal else 0.0,
         "collision": cfg["collision"] if first_collision else 0.0,
         "discomfort": cfg["discomfort"] * dt if nearest_surface_m < cfg["discomfort_distance"] else 0.0,
+        "proximity": cfg["proximity"]
+        * dt
+        * max(0.0, 1.0 - max(nearest_surface_m, 0.0) / cfg["proximity_distance"]),
         "time": cfg["time"] * dt,
         "forecast_intrusion": cfg["forecast_intrusion"] * dt * expected_intrusions,
     }

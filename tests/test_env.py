@@ -424,3 +424,22 @@ def test_goal_frame_is_the_world_observation_rotated_toward_the_goal(guidance: s
         driven += float(np.hypot(*env.episode_state.robot_vel)) * env.dt
         assert obs["robot"][3] > 0.3 and abs(obs["robot"][4]) < 1e-6
     assert info["goal_distance"] == pytest.approx(start - driven, abs=1e-6)
+
+
+def test_proximity_reward_grows_as_the_gap_to_a_pedestrian_shrinks() -> None:
+    """The graded proximity penalty: 0 beyond proximity_distance, then linear in the gap, the full
+    weight per second at contact; off (0) by default, as every other component's value shows."""
+    from dilong_env.config import DEFAULT_CONFIG
+    from dilong_env.rewards import reward_components
+
+    cfg = {**DEFAULT_CONFIG["reward"], "proximity": -2.0, "proximity_distance": 1.0}
+
+    def penalty(gap: float) -> float:
+        return reward_components(cfg, 0.2, 0.0, False, False, gap, 0.0)["proximity"]
+
+    assert penalty(np.inf) == 0.0 and penalty(1.0) == 0.0 and penalty(1.5) == 0.0
+    assert penalty(0.0) == pytest.approx(-0.4) and penalty(-0.1) == pytest.approx(-0.4)
+    assert penalty(0.5) == pytest.approx(-0.2)
+    gaps = np.linspace(0.0, 1.0, 11)
+    assert np.all(np.diff([penalty(g) for g in gaps]) > 0)  # nearer is always worse
+    assert reward_components(DEFAULT_CONFIG["reward"], 0.2, 0.0, False, False, 0.0, 0.0)["proximity"] == 0.0

@@ -246,6 +246,45 @@ def test_resolve_policy_names_a_planner_or_a_trained_run(ppo_run, tmp_path) -> N
         resolve_policy(str(tmp_path))
 
 
+def test_policy_refuses_an_env_setting_it_was_not_trained_in(ppo_run) -> None:
+    """Same observation shapes, other meaning (frame, guidance, action limits): refused, naming the key."""
+    policy = SB3Policy.from_path(ppo_run)
+    run = json.loads((ppo_run / "train_config.json").read_text())
+    for override, key in [
+        ({"observation": {"frame": "goal"}}, "observation.frame"),
+        ({"guidance": {"type": "path"}}, "guidance.type"),
+        ({"action": {"max_speed": 1.0}}, "action.max_speed"),
+        ({"policy_hz": 10.0}, "policy_hz"),
+    ]:
+        env = gym.make(ENV_NAME, config=merge_config(run["eval_env_config"], override))
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match=rf"trained in another env setting \({key}: trained"):
+            policy.reset(env)
+    # a setting outside the model's inputs (here the scene and the reward) is free to differ
+    env = gym.make(ENV_NAME, config=merge_config(run["eval_env_config"], {"reward": {"collision": -1.0}}))
+    env.reset(seed=0)
+    policy.reset(env)
+
+
+def test_shipped_policies_resolve_by_name(ppo_run, tmp_path, monkeypatch) -> None:
+    """A run folder under agents/trained/ is a policy by its folder name, with its own forecast."""
+    import shutil
+
+    from agents import policies
+
+    trained = tmp_path / "trained"
+    shutil.copytree(ppo_run, trained / "ppo-cv-tiny")
+    (trained / "not-a-run").mkdir()
+    monkeypatch.setattr(policies, "TRAINED_DIR", trained)
+    assert list(policies.shipped_policies()) == ["ppo-cv-tiny"]
+    policy = resolve_policy("ppo-cv-tiny")
+    assert isinstance(policy, SB3Policy) and policy.name == "ppo-cv-tiny"
+    assert policies.trained_policy_path("ppo-cv-tiny") == trained / "ppo-cv-tiny"
+    assert policies.trained_policy_path("goal") is None
+    with pytest.raises(ValueError, match=r"a shipped trained policy \(ppo-cv-tiny\)"):
+        resolve_policy("astar")
+
+
 def test_expand_scenes_keeps_order_and_drops_duplicates() -> None:
     assert catalog.expand_scenes(["synthetic:plaza-5", "synthetic:plaza*"]) == [
         "synthetic:plaza-5",

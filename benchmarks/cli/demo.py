@@ -2,7 +2,8 @@
 
 On the embedded plaza, with no data: the scene's summary; forecast accuracy of the baselines
 (and of the shipped Di-Long checkpoint, when the install has one) on the plaza's test split;
-the goal and forecast-MPC planners on the same held-apart episodes; a video of a forecast-MPC
+the goal, social-force and forecast-MPC planners and the shipped trained policies of the scene
+(`agents.policies.shipped_policies`) on the same held-apart episodes; a video of a forecast-MPC
 episode; a printed summary and ``summary.json``. With a data root (``--data-root`` or
 ``$DILONG_DATA_ROOT``) the forecast evaluation and the episodes run on SDD as well.
 """
@@ -48,6 +49,26 @@ def _navigation_rows(env_config: dict, n_episodes: int, seed: int) -> tuple[list
     return rows, episodes
 
 
+def _trained_rows(dataset: str, episodes: list, data_root: str | None, seed: int) -> list[dict]:
+    """The shipped trained policies of ``dataset``'s scenes on the planners' episodes, each in its
+    training run's env setting (observation frame, guidance) with its own forecasts."""
+    from agents.evaluation import aggregate, eval_env_config, run_episodes
+    from agents.policies import resolve_policy, shipped_policies
+    from agents.sb3_policy import trained_run_config
+    from dilong_env.env import DiLongCrowdEnv
+
+    rows = []
+    for name, path in shipped_policies().items():
+        run = trained_run_config(path) or {}
+        if not run.get("scenes") or not all(s.startswith(f"{dataset}:") for s in run["scenes"]):
+            continue
+        config = eval_env_config(episodes, run["forecast"], data_root=data_root, trained_policy=path)
+        env = DiLongCrowdEnv(config=config)
+        records = run_episodes(env, resolve_policy(name), episodes, seed=seed, progress=False)
+        rows.append({"policy": f"{name} ({run['forecast']})", **aggregate(records, seed=seed)})
+    return rows
+
+
 def run_demo(out: str | Path, data_root: DataRootLike = None, seed: int = 0, episodes: int = 6) -> dict:
     """Run the demo, write its files into ``out`` and return the summary."""
     from dilong_env.env import DiLongCrowdEnv
@@ -86,9 +107,11 @@ def run_demo(out: str | Path, data_root: DataRootLike = None, seed: int = 0, epi
     scenes = {"synthetic": "synthetic:plaza-5"} | ({"sdd": "sdd:gates/video2"} if data_root else {})
     summary["navigation"] = {}
     for dataset, scene_id in scenes.items():
-        print(f"3/4 planners on {episodes} held-apart episodes of {scene_id} (cv forecasts)")
+        print(f"3/4 planners (cv forecasts) and shipped trained policies on {episodes} held-apart "
+              f"episodes of {scene_id}")  # fmt: skip
         cfg = {"scene": scene_id, "data_root": data_root, "predictor": "cv"}
         rows, eps = _navigation_rows(cfg, episodes, seed)
+        rows += _trained_rows(dataset, eps, data_root, seed)
         summary["navigation"][dataset] = rows
         keys = ["policy", "success_rate", "collision_rate", "time_to_goal", "min_distance"]
         headers = ["policy", "success", "collision", "time to goal (s)", "min distance (m)"]
