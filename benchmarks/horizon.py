@@ -185,7 +185,8 @@ def markdown(payload: dict[str, Any]) -> str:
     return head + format_table(["horizon", "train / test windows", *methods], rows, markdown=True) + "\n"
 
 
-def plot(records: list[dict[str, Any]], path: Path, samples: int) -> None:
+def plot(records: list[dict[str, Any]], path: Path, samples: int, title: str = "") -> None:
+    """ADE and FDE against the horizon, one line per method (error bars: std over sampling seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -202,8 +203,11 @@ def plot(records: list[dict[str, Any]], path: Path, samples: int) -> None:
     for ax, metric in zip(axes, ("ADE", "FDE"), strict=True):
         ax.set_xlabel("prediction horizon t_f (s)")
         ax.set_ylabel(f"{metric}, best of {samples} ({unit})")
+        ax.set_title(f"{metric} vs prediction horizon")
         ax.grid(alpha=0.3)
     axes[0].legend()
+    if title:
+        fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
 
 
@@ -241,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    plot(records, args.out / f"{NAME}.png", budget.samples)
+    plot(records, args.out / f"{NAME}.png", budget.samples,
+         title=f"{dataset}, cpu preset, {budget.epochs} epochs per horizon")  # fmt: skip
     publish(args.out, NAME, payload, markdown(payload))
     return report_failures(NAME, failed)
 

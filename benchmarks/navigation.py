@@ -502,8 +502,11 @@ def plot_rates(records: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     manifests = list(dict.fromkeys(r["manifest"] for r in records)) or ["(none)"]
-    fig, axes = plt.subplots(1, len(manifests), figsize=(1.2 + 5.5 * len(manifests), 3.8), squeeze=False)
-    for ax, manifest in zip(axes[0], manifests, strict=True):
+    # one panel a row: the method labels are long, and side by side they shrank to unreadable
+    width = 2.5 + 0.55 * max([sum(r["manifest"] == m for r in records) for m in manifests] + [1])
+    size = (max(width, 7.0), 4.2 * len(manifests))
+    fig, axes = plt.subplots(len(manifests), 1, figsize=size, squeeze=False)
+    for ax, manifest in zip(axes[:, 0], manifests, strict=True):
         rows = [r for r in records if r["manifest"] == manifest]
         x = np.arange(len(rows))
         for k, (key, colour) in enumerate((("success_rate", "#3b8c4a"), ("collision_rate", "#c4453b"))):
@@ -511,12 +514,13 @@ def plot_rates(records: list[dict], path: Path) -> None:
             ax.bar(x + (k - 0.5) * 0.38, [v or 0.0 for v in vals], 0.38, color=colour,
                    yerr=_err(vals, [r.get(f"{key}_ci") for r in rows]), capsize=3,
                    label=key.replace("_rate", ""))  # fmt: skip
-        ax.set_xticks(x, [r["label"] for r in rows], rotation=30, ha="right", fontsize=8)
-        ax.set_ylim(0, 1.05)
+        ax.set_xticks(x, [r["label"] for r in rows], rotation=30, ha="right", fontsize=9)
+        ax.set_ylim(0, 1.18)
         ax.set_ylabel("rate (95 % CI)")
+        ax.grid(axis="y", alpha=0.3)
         n = rows[0]["n_episodes"] if rows else 0
         ax.set_title(f"{manifest} ({n} episodes)")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper right", ncol=2)
     save_figure(fig, path)
 
 
@@ -528,9 +532,12 @@ def plot_deltas(deltas: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     manifests = list(dict.fromkeys(d["manifest"] for d in deltas)) or ["(none)"]
-    height = 1.5 + 0.45 * max([sum(d["manifest"] == m for d in deltas) for m in manifests] + [1])
-    fig, axes = plt.subplots(1, len(manifests), figsize=(6.5 * len(manifests), height), squeeze=False)
-    for ax, manifest in zip(axes[0], manifests, strict=True):
+    counts = [sum(d["manifest"] == m for d in deltas) for m in manifests]
+    fig, axes = plt.subplots(
+        len(manifests), 1, figsize=(10.0, sum(1.2 + 0.42 * max(c, 1) for c in counts)), squeeze=False,
+        height_ratios=[max(c, 1) + 2 for c in counts],
+    )  # fmt: skip
+    for ax, manifest in zip(axes[:, 0], manifests, strict=True):
         rows = [d for d in deltas if d["manifest"] == manifest]
         y = np.arange(len(rows))
         for k, (key, colour) in enumerate((("success", "#3b8c4a"), ("collision", "#c4453b"))):
@@ -538,13 +545,14 @@ def plot_deltas(deltas: list[dict], path: Path) -> None:
             ax.barh(y + (k - 0.5) * 0.38, [v or 0.0 for v in vals], 0.38, color=colour,
                     xerr=_err(vals, [d.get(f"{key}_ci") for d in rows]), capsize=3,
                     label=f"Δ {key}")  # fmt: skip
-        ax.set_yticks(y, [d["comparison"] for d in rows], fontsize=8)
+        ax.set_yticks(y, [d["comparison"] for d in rows], fontsize=9)
         ax.invert_yaxis()
         ax.axvline(0.0, color="black", lw=0.8)
         ax.set_xlim(-1.05, 1.05)
         ax.set_xlabel("paired difference a - b (95 % CI)")
         ax.set_title(f"value of prediction, {manifest}")
-        ax.legend(fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
     save_figure(fig, path)
 
 

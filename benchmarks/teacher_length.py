@@ -151,7 +151,10 @@ def markdown(payload: dict[str, Any]) -> str:
     return head + format_table(["teacher observes", "t_a", "ADE", "FDE"], rows, markdown=True) + "\n"
 
 
-def plot(records: list[dict[str, Any]], references: list[dict[str, Any]], path: Path, samples: int) -> None:
+def plot(
+    records: list[dict[str, Any]], references: list[dict[str, Any]], path: Path, samples: int, title: str = ""
+) -> None:
+    """ADE and FDE of the student against the teacher's observation, references as lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -167,8 +170,11 @@ def plot(records: list[dict[str, Any]], references: list[dict[str, Any]], path: 
             ax.axhline(ref[metric], linestyle=style, color="grey", label=ref["method"])
         ax.set_xlabel("teacher observation t_p + t_a (s)")
         ax.set_ylabel(f"{metric.upper()}, best of {samples} ({unit})")
+        ax.set_title(f"{metric.upper()} vs teacher observation length")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
 
 
@@ -202,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    plot(records, references, args.out / f"{NAME}.png", budget.samples)
+    plot(records, references, args.out / f"{NAME}.png", budget.samples,
+         title=f"{dataset} long term, cpu preset, {budget.epochs} epochs per anchor")  # fmt: skip
     publish(args.out, NAME, payload, markdown(payload))
     return report_failures(NAME, failed)
 
