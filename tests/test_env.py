@@ -249,7 +249,7 @@ def test_reset_config_override_and_unicycle() -> None:
 
 
 def test_shipped_manifests_load_and_replay(data_root: Path) -> None:
-    from dilong_env.manifests import MANIFESTS, manifest_path
+    from dilong_env.manifests import MANIFESTS, SDD_TEST_SCENES, manifest_path
 
     for name, (scenes, per_scene, protocol) in MANIFESTS.items():
         episodes = read_manifest(manifest_path(name))
@@ -259,6 +259,12 @@ def test_shipped_manifests_load_and_replay(data_root: Path) -> None:
         keys = {(e.scene, e.replaced_agent, e.start_time, e.start, e.goal) for e in episodes}
         assert len(keys) == len(episodes), name
     assert len(read_manifest(manifest_path("sdd-test-random"))) == 60
+    # the large manifests: a success rate's Wilson half-width at most ~0.07 even at p = 0.5
+    big = read_manifest(manifest_path("sdd-test-random-240"))
+    assert len(big) == 240 and {sum(e.scene == s for e in big) for s in SDD_TEST_SCENES} == {80}
+    plaza = {(e.replaced_agent, e.start_time) for e in read_manifest(manifest_path("plaza-5-all"))}
+    assert len(plaza) >= 120  # every admissible track of the held-apart plaza
+    assert {(e.replaced_agent, e.start_time) for e in read_manifest(manifest_path("plaza-5"))} <= plaza
     cfg = {"scene": "sdd:hyang/video8", "data_root": str(data_root), "predictor": "none"}
     env = DiLongCrowdEnv(config={**cfg, "observation": {"type": "kinematics"}})
     sdd = [e for e in read_manifest(manifest_path("sdd-test")) if e.scene == "sdd:hyang/video8"]

@@ -6,7 +6,11 @@
 - ``sdd-test-random.json``: 20 episodes on each of those videos with the random protocol (start
   and goal drawn in free space, the recorded crowd replayed from a random time), because those
   three videos hold only 16 pedestrian tracks the replace protocol admits (19 before episodes
-  needed a free path from start to goal).
+  needed a free path from start to goal);
+- ``plaza-5-all.json`` (every one of the 123 tracks the replace protocol admits) and
+  ``sdd-test-random-240.json``: the same scenes and protocols with all
+  and 80 episodes per video, so that a success rate's 95 % interval is at most about +-0.07 wide
+  (the 20- and 60-episode manifests give +-0.2 and +-0.12, too wide to tell methods apart).
 
 Each scene's episodes are distinct pedestrian tracks, drawn without replacement from all that the
 replace protocol admits (all of them when there are fewer): a replayed episode is deterministic,
@@ -35,6 +39,8 @@ MANIFESTS = {
     "plaza-5": (["synthetic:plaza-5"], 20, "replace"),
     "sdd-test": (SDD_TEST_SCENES, 20, "replace"),
     "sdd-test-random": (SDD_TEST_SCENES, 20, "random"),
+    "plaza-5-all": (["synthetic:plaza-5"], 1000, "replace"),
+    "sdd-test-random-240": (SDD_TEST_SCENES, 80, "random"),
 }
 
 
