@@ -38,6 +38,8 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
     clash = sorted(set(overrides) & set(fields))
     if clash:
         raise ValueError(f"--overrides may not set {clash}: use their own flags")
+    # flags left out take TrainConfig's documented defaults
+    fields = {k: v for k, v in fields.items() if not (k in ("n_envs", "total_steps") and v is None)}
     config = TrainConfig.from_dict({**fields, **overrides})
     out = train(config, progress=not args.quiet)
     print(f"model, logs and stats in {out}")
@@ -110,11 +112,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="held-apart manifest: a path or a shipped name (sdd-test, plaza-5; default: generated)",
     )
-    p.add_argument("--n-envs", type=int, default=1, help="envs stepped together (default 1)")
+    p.add_argument("--n-envs", type=int, default=None, help="envs stepped together (default 16)")
     p.add_argument(
         "--workers", type=int, default=1, help="processes the envs are spread over (default 1: this one)"
     )
-    p.add_argument("--steps", type=int, default=200_000, help="total env steps")
+    p.add_argument("--steps", type=int, default=None, help="total env steps (default 1,000,000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--residual",
@@ -157,7 +159,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--episodes",
         type=Path,
         required=True,
-        help="episode manifest (dilong env episodes), or a shipped one: plaza-5, sdd-test",
+        help="episode manifest (dilong env episodes), or a shipped one (plaza-5, plaza-5-all, sdd-test, "
+        "sdd-test-random, sdd-test-random-240)",
     )
     p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
     p.add_argument("--seed", type=int, default=0)

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor
 
 from agents.curriculum import GoalCurriculum
 from agents.residual import ResidualAction
-from agents.train_config import FORECASTS, TrainConfig
+from agents.train_config import FORECASTS, TRAIN_ENV_DEFAULTS, TrainConfig
 from agents.vec_env import BatchedSubprocVecEnv
 from dilong_env import ENV_ID
 from dilong_env.config import DEFAULT_CONFIG, merge_config, validate_config
@@ -48,7 +48,8 @@ def make_env_config(config: TrainConfig, scenes: list[str]) -> dict[str, Any]:
         "predictor": predictor,
         "observation": {"type": obs_type},
     }
-    env_config = merge_config(merge_config(DEFAULT_CONFIG, config.env_config), owned)
+    defaults = merge_config(DEFAULT_CONFIG, TRAIN_ENV_DEFAULTS)
+    env_config = merge_config(merge_config(defaults, config.env_config), owned)
     validate_config(env_config)
     return env_config
 

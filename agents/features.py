@@ -13,7 +13,8 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
     (joint=True: each agent's row also carries the robot state, relative velocity, distance and
      the time and distance of closest approach at constant velocities, the two distances also in
-     metres capped at 5 m so the range where collisions are decided spans inputs of order 1)
+     metres capped at 5 m so the range where collisions are decided spans inputs of order 1, and
+     the signed offset and miss vector in metres: which side a pedestrian passes on)
     e -> masked mean over agents (B, agent_dim), masked max over agents (B, agent_dim)
     [r, mean, max, n_agents / N, o] -> Linear + ReLU -> features (B, features_dim)
 
@@ -43,8 +44,9 @@ from torch import nn
 ROBOT_DIM = 7  # goal offset (2), goal distance, velocity (2), cos/sin heading
 #: Per-agent joint features (``joint=True``): relative velocity (2), distance, closest-approach
 #: time and distance, the distance and the closest approach again in metres capped at
-#: `NEAR_RANGE_M`, and the robot's own state (ROBOT_DIM) beside each agent.
-JOINT_DIM = 7 + ROBOT_DIM
+#: `NEAR_RANGE_M`, the agent's offset and its miss vector (where it passes the robot at closest
+#: approach) in metres clipped to +-`NEAR_RANGE_M` (2 + 2), and the robot's state (ROBOT_DIM).
+JOINT_DIM = 11 + ROBOT_DIM
 #: Metres up to which the near-range copies of distance and closest approach resolve: inputs of
 #: order 1 across the 0-5 m where collisions are decided (divided by ``distance_scale`` the same
 #: range spans 0-0.5, too fine a difference for the encoder to learn avoidance from quickly).
@@ -146,13 +148,18 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         Relative velocity, distance, and the time (over ``horizon_s``) and distance of the
         closest approach if both kept their velocities: what says an agent is on a collision
         course, which the agent encoder could not work out without the robot's own velocity.
+        The signed miss vector says on which side it passes: distances alone are symmetric, and a
+        policy watching a head-on pedestrian through offsets divided by ``distance_scale`` sees
+        the side only as a difference of a few hundredths, so it never learned to step aside
+        (measured: PPO's collisions were head-on pedestrians met at full speed).
         """
         n = offsets.shape[1]
         rel_vel = agents[..., 2:4] - robot[:, None, 3:5]  # m/s
         pos = offsets * self.distance_scale  # m, agent relative to robot
         speed2 = (rel_vel * rel_vel).sum(-1).clamp(min=1e-6)
         t_star = (-(pos * rel_vel).sum(-1) / speed2).clamp(0.0, self.horizon_s)
-        closest = (pos + rel_vel * t_star[..., None]).norm(dim=-1)
+        miss = pos + rel_vel * t_star[..., None]  # m, the agent relative to the robot then
+        closest = miss.norm(dim=-1)
         context = robot[:, None, :].expand(-1, n, -1)
         distance = pos.norm(dim=-1, keepdim=True)
         return th.cat(
@@ -163,6 +170,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
                 closest[..., None] / self.distance_scale,
                 distance.clamp(max=NEAR_RANGE_M),
                 closest[..., None].clamp(max=NEAR_RANGE_M),
+                pos.clamp(-NEAR_RANGE_M, NEAR_RANGE_M),
+                miss.clamp(-NEAR_RANGE_M, NEAR_RANGE_M),
                 context,
             ],
             dim=-1,

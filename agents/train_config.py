@@ -31,6 +31,12 @@ FORECASTS: dict[str, tuple[str, str]] = {
 NORMALIZABLE_KEYS = ("robot", "agents", "forecast", "obstacles")
 #: Env config keys TrainConfig sets itself (so env_config may not override them).
 OWNED_KEYS = ("scene", "data_root", "predictor")
+#: Env settings a training run uses unless its ``env_config`` sets them (merged under it, key by
+#: key). Chosen by measurement (issue 16, README Agents): the goal-aligned frame makes "drive at
+#: the goal" one constant action, which PPO learned within 50k steps where in the world frame it
+#: had not by 500k; path guidance steers around the static obstacles that otherwise made a third
+#: of the collisions.
+TRAIN_ENV_DEFAULTS: dict[str, Any] = {"observation": {"frame": "goal"}, "guidance": {"type": "path"}}
 
 
 @dataclass
@@ -48,10 +54,10 @@ class TrainConfig:
     eval_freq: int = 20_000  # env steps (all envs together) between evaluations; 0 = none
     checkpoint_freq: int = 50_000  # env steps between checkpoints; 0 = none
     allow_eval_overlap: bool = False  # permit evaluation scenes that are also training scenes
-    n_envs: int = 1  # training envs stepped together (one batch of policy inference a step)
+    n_envs: int = 16  # training envs stepped together (one batch of policy inference a step)
     workers: int = 1  # processes the envs are spread over (1: all in this one; agents.vec_env)
     start_method: str = "forkserver"  # worker start method: "forkserver" or "spawn"
-    total_steps: int = 200_000  # env steps (PPO rounds up to a whole rollout)
+    total_steps: int = 1_000_000  # env steps (PPO rounds up to a whole rollout)
     seed: int = 0
     out: str | None = None  # run folder; None = runs/<algo>-<forecast>-seed<seed>
     features_dim: int = 128  # CrowdFeaturesExtractor output width
@@ -66,7 +72,9 @@ class TrainConfig:
     # PPO: one features extractor for the policy and the value function (SB3's default), or one
     # each, so the value loss (collisions are hard to predict) does not reshape the policy's features
     share_features_extractor: bool = True
-    log_std_init: float = 0.0  # initial log std of the Gaussian policy (in [-1, 1] action units)
+    # initial log std of the Gaussian policy (in [-1, 1] action units): std 0.37, so early
+    # episodes are not decided by the noise (log std 0 collided in 0.7 of them at random)
+    log_std_init: float = -1.0
     # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
     # env steps per round (extra to total_steps), DAgger rounds after plain cloning, fit epochs
     bc_teacher: str | None = None
@@ -84,15 +92,17 @@ class TrainConfig:
     clip_range: float = 0.2  # PPO: policy ratio clip
     # VecNormalize, saved with the model (vecnormalize.pkl) and applied when it is evaluated:
     # returns scaled by their running std, and running mean/std of the named observation keys
-    normalize_reward: bool = False
+    normalize_reward: bool = True
     normalize_obs_keys: list[str] = field(default_factory=list)
     # goal curriculum (agents.curriculum): training goals first this many seconds of the replaced
     # pedestrian's track ahead, growing to whole tracks over curriculum_steps (None: whole tracks)
-    curriculum_start_seconds: float | None = None
-    curriculum_steps: int = 300_000
-    n_steps: int = 512  # PPO: rollout length per env
-    batch_size: int = 128  # PPO minibatch / SAC batch
-    n_epochs: int = 10  # PPO: epochs per rollout
+    curriculum_start_seconds: float | None = 8.0
+    curriculum_steps: int = 600_000
+    n_steps: int = 128  # PPO: rollout length per env (x n_envs = 2048 steps a rollout)
+    batch_size: int = 256  # PPO minibatch / SAC batch
+    # PPO: epochs per rollout; 10 (SB3's default) gave approx_kl up to 0.04 and clip fractions of
+    # 0.3, and the update took half of learn()'s time
+    n_epochs: int = 5
     buffer_size: int = 50_000  # SAC replay size (a forecast observation is ~10 kB, stored twice)
     learning_starts: int = 1_000  # SAC: random steps before learning
     env_config: dict[str, Any] = field(default_factory=dict)  # overrides of DEFAULT_CONFIG

@@ -2,8 +2,10 @@
 
 Per run, finished training episodes are binned by env steps: success rate, collision rate by
 kind (pedestrian, other agent, obstacle or wall), timeout rate, mean return, episode length and
-action saturation. Runs that share a label (training seeds of one setup) are drawn as their mean
-with a band from the lowest to the highest seed.
+action saturation; and, where the run evaluated itself (``eval/evaluations.npz`` of its
+`agents.callbacks.ManifestEvalCallback`), the deterministic success rate on its held-apart
+manifest at each evaluation. Runs that share a label (training seeds of one setup) are drawn as
+their mean with a band from the lowest to the highest seed.
 
     python -m benchmarks.learning_curves LABEL=RUN[,RUN...] [LABEL=...] [--bin 25000]
         [--out DIR] [--name learning_curves]
@@ -51,7 +53,37 @@ def load_curve(run: str | Path, bin_steps: int = 25_000) -> dict[str, Any]:
         out["timeout"].append(float(np.mean([r["timeout"] == "True" for r in sel])))
         for m in ("return", "length", "action_saturation"):
             out[m].append(float(np.mean([float(r[m]) for r in sel])))
+    out.update(load_evaluations(run))
     return out
+
+
+def load_evaluations(run: str | Path) -> dict[str, list]:
+    """``{"eval_steps", "eval_success", "eval_episodes"}`` from a run's evaluations (empty lists if none)."""
+    path = Path(run) / "eval" / "evaluations.npz"
+    if not path.is_file():
+        return {"eval_steps": [], "eval_success": [], "eval_episodes": []}
+    try:
+        with np.load(path) as data:
+            steps, successes = data["timesteps"], data["successes"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"{path} is not an SB3 evaluations file with successes ({exc})") from None
+    return {
+        "eval_steps": [int(t) for t in steps],
+        "eval_success": [float(np.mean(s)) for s in successes],
+        "eval_episodes": [int(np.size(s)) for s in successes],
+    }
+
+
+def eval_band(curves: Sequence[dict[str, Any]]) -> dict[str, list[float]]:
+    """Mean, lowest and highest held-apart success over runs, at the evaluations all of them reached."""
+    n = min(len(c["eval_steps"]) for c in curves)
+    values = np.array([c["eval_success"][:n] for c in curves], dtype=np.float64).reshape(len(curves), n)
+    return {
+        "steps": list(curves[0]["eval_steps"][:n]),
+        "mean": values.mean(axis=0).tolist() if n else [],
+        "low": values.min(axis=0).tolist() if n else [],
+        "high": values.max(axis=0).tolist() if n else [],
+    }
 
 
 def band(curves: Sequence[dict[str, Any]], measure: str) -> dict[str, list[float]]:
@@ -67,7 +99,8 @@ def band(curves: Sequence[dict[str, Any]], measure: str) -> dict[str, list[float
 
 
 def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -> Path:
-    """Success rate and pedestrian / obstacle collision rates vs env steps, one line per label."""
+    """Success and pedestrian / obstacle collision rates of training episodes vs env steps, one line
+    per label, and the held-apart success of the runs' evaluations where they have them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -77,19 +110,38 @@ def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -
 
     panels = (("success", "success rate"), ("collision_pedestrian", "pedestrian collisions"),
               ("collision_obstacle", "obstacle and wall collisions"))  # fmt: skip
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharex=True)
-    for ax, (measure, name) in zip(axes, panels, strict=True):
+    evaluated = any(c["eval_steps"] for curves in groups.values() for c in curves)
+    n_panels = len(panels) + evaluated
+    fig, axes = plt.subplots(1, n_panels, figsize=(4.2 * n_panels, 3.8), sharex=True)
+    colours = {label: f"C{i}" for i, label in enumerate(groups)}
+    for ax, (measure, name) in zip(axes, panels, strict=False):
         for label, curves in groups.items():
             b = band(curves, measure)
             x = np.array(b["steps"]) / 1e3
-            (line,) = ax.plot(x, b["mean"], label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})")
+            ax.plot(x, b["mean"], color=colours[label],
+                    label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})")  # fmt: skip
             if len(curves) > 1:
-                ax.fill_between(x, b["low"], b["high"], color=line.get_color(), alpha=0.2)
-        ax.set_title(name)
+                ax.fill_between(x, b["low"], b["high"], color=colours[label], alpha=0.2)
+        ax.set_title(f"training episodes: {name}", fontsize=10)
+    if evaluated:
+        ax = axes[-1]
+        for label, curves in groups.items():
+            if not all(c["eval_steps"] for c in curves):
+                continue
+            b = eval_band(curves)
+            x = np.array(b["steps"]) / 1e3
+            ax.plot(x, b["mean"], marker="o", ms=3, color=colours[label], label=label)
+            if len(curves) > 1:
+                ax.fill_between(x, b["low"], b["high"], color=colours[label], alpha=0.2)
+        episodes = sorted({n for curves in groups.values() for c in curves for n in c["eval_episodes"]})
+        ax.set_title(
+            f"held-apart success, deterministic ({'/'.join(map(str, episodes))} episodes)", fontsize=10
+        )
+    for ax in axes:
         ax.set_xlabel("env steps (thousands)")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("share of training episodes")
+    axes[0].set_ylabel("rate")
     axes[0].legend(fontsize=7, loc="upper left")
     if title:
         fig.suptitle(title)

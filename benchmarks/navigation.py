@@ -651,7 +651,7 @@ def main(argv: list[str] | None = None) -> int:
         "evaluate them as rows: e.g. --train none cv dilong --train-seeds 3 --train-steps 1000000",
     )
     parser.add_argument("--train-seeds", type=int, default=1, help="training seeds per forecast (default 1)")
-    parser.add_argument("--train-steps", type=int, default=200_000, help="env steps per training")
+    parser.add_argument("--train-steps", type=int, default=1_000_000, help="env steps per training")
     parser.add_argument(
         "--train-overrides", default=None, help="TrainConfig fields as JSON for every training"
     )

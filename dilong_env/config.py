@@ -92,6 +92,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "time": -0.05,  # per second
         "forecast_intrusion": 0.0,  # per second times the share of forecast samples within intrusion_radius
         "intrusion_radius": 0.6,  # m, around the robot, at the forecast's next step
+        # per second x (1 - t / collision_course_horizon) for the agent met soonest (t) within the
+        # radii plus collision_course_margin at constant velocities: a time-to-collision cost; 0 = off
+        "collision_course": 0.0,
+        "collision_course_horizon": 2.0,  # s
+        "collision_course_margin": 0.1,  # m, added to the two radii
     },
     "render": {"width": 800, "tail_seconds": 3.0},
 }
@@ -175,6 +180,7 @@ def validate_config(config: Mapping[str, Any]) -> None:
         "reward.discomfort_distance",
         "reward.proximity_distance",
         "reward.intrusion_radius",
+        "reward.collision_course_horizon",
         "reactive.trigger_distance",
         "reactive.release_distance",
     ]
@@ -182,7 +188,7 @@ def validate_config(config: Mapping[str, Any]) -> None:
         value = _get(config, key)
         if not value > 0:
             raise ConfigError(f"config {key!r} must be positive, got {value!r}")
-    for key in ("guidance.inflation", "guidance.inflation_cost"):
+    for key in ("guidance.inflation", "guidance.inflation_cost", "reward.collision_course_margin"):
         if _get(config, key) < 0:
             raise ConfigError(f"config {key!r} must be >= 0, got {_get(config, key)!r}")
     if config["observation"]["n_rays"] < 0:

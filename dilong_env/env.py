@@ -34,7 +34,7 @@ from dilong_env.forecasting import ForecastSet, PositionLog, online_history, sel
 from dilong_env.guidance import Route
 from dilong_env.observations import ObservationInputs, frame_angle, make_observation_type
 from dilong_env.replay import ReactiveConfig, ReactiveCrowd, kinematic_bodies
-from dilong_env.rewards import expected_intrusions, reward_components
+from dilong_env.rewards import collision_course, expected_intrusions, reward_components
 from dilong_env.scene_assets import SceneAssetCache, SceneAssets, SceneAssetSpec
 from dilong_env.world import Contact, World
 from predictors.data import catalog
@@ -396,6 +396,7 @@ class DiLongCrowdEnv(gym.Env):
         s.stats.update(s.robot_pos, s.robot_vel, ped_dist)
         reached = math.hypot(*(s.goal - s.robot_pos)) < self.config["episode"]["goal_radius"]
         intrusions = self._expected_intrusions()
+        course = self._collision_course()
         progress_dist = self._progress_distance(s)
         rewards = reward_components(
             self.config["reward"],
@@ -405,6 +406,7 @@ class DiLongCrowdEnv(gym.Env):
             first_collision,
             ped_surface,
             intrusions,
+            course,
         )
         s.distance_left = progress_dist
         return rewards, reached
@@ -465,6 +467,18 @@ class DiLongCrowdEnv(gym.Env):
         j = int(np.clip(round((s.t - fs.time) * self.predictor.fps), 0, fs.samples.shape[2] - 1))
         return expected_intrusions(
             s.robot_pos, fs.samples[:, :, j], self.config["reward"]["intrusion_radius"]
+        )
+
+    def _collision_course(self) -> float:
+        """`rewards.collision_course` of the present agents (0 when that reward is off)."""
+        cfg = self.config["reward"]
+        s = self._state
+        if cfg["collision_course"] == 0.0 or not len(s.agents[0]):
+            return 0.0
+        idx, positions, velocities = s.agents
+        clearance = self.config["robot"]["radius"] + s.assets.radii[idx] + cfg["collision_course_margin"]
+        return collision_course(
+            s.robot_pos, s.robot_vel, positions, velocities, clearance, cfg["collision_course_horizon"]
         )
 
     # ----------------------------------------------------------------- forecasts

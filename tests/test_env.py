@@ -432,6 +432,44 @@ def test_goal_frame_is_the_world_observation_rotated_toward_the_goal(guidance: s
     assert info["goal_distance"] == pytest.approx(start - driven, abs=1e-6)
 
 
+def test_collision_course_cost_rises_as_a_collision_nears_and_drops_when_the_robot_steps_aside() -> None:
+    """The time-to-collision cost: 1 - t / horizon for the soonest agent on a collision course at
+    constant velocities, 0 for one passing wide or moving away, and it falls at once when the
+    robot's velocity turns off the course (what makes stepping aside pay immediately)."""
+    from dilong_env.rewards import collision_course
+
+    robot, clear = np.zeros(2), np.array([0.7])
+
+    def cost(pos, vel, robot_vel=(1.5, 0.0), horizon=2.0):
+        return collision_course(robot, np.array(robot_vel, float), np.array([pos], float),
+                                np.array([vel], float), clear, horizon)  # fmt: skip
+
+    # head-on at 2.8 m/s closing: contact (0.7 m) after (d - 0.7) / 2.8 s
+    far, near = cost((5.0, 0.0), (-1.3, 0.0)), cost((3.0, 0.0), (-1.3, 0.0))
+    assert far == pytest.approx(max(0.0, 1 - (5.0 - 0.7) / 2.8 / 2.0))
+    assert near == pytest.approx(1 - (3.0 - 0.7) / 2.8 / 2.0) and near > far
+    assert cost((0.5, 0.0), (-1.3, 0.0)) == 1.0  # already within the clearance
+    assert cost((3.0, 1.0), (-1.3, 0.0)) == 0.0  # passes 1 m to the side
+    assert cost((-3.0, 0.0), (-1.3, 0.0)) == 0.0  # behind and falling back
+    assert cost((3.0, 0.0), (-1.3, 0.0), robot_vel=(0.9, 1.2)) < near  # stepping aside
+    assert collision_course(robot, np.zeros(2), np.zeros((0, 2)), np.zeros((0, 2)), clear[:0], 2.0) == 0.0
+    # the env: driving straight on (seed 0 of the plaza) ends in a pedestrian, and the cost is
+    # paid in the steps before it, never more than the weight per second
+    env = DiLongCrowdEnv(config={**FAST, "reward": {"collision_course": -1.0}})
+    env.reset(seed=0)
+    costs, info = [], {}
+    for _ in range(60):
+        _, _, term, trunc, info = env.step(np.array([1.0, 0.0], np.float32))
+        costs.append(info["rewards"]["collision_course"])
+        if term or trunc:
+            break
+    assert info["collision"] and info["contacts"][0]["kind"] == "pedestrian"
+    assert all(c < 0.0 for c in costs[-3:]) and min(costs) >= -1.0 * env.dt - 1e-9
+    plain = DiLongCrowdEnv(config=FAST)
+    plain.reset(seed=0)
+    assert plain.step(np.zeros(2, np.float32))[4]["rewards"]["collision_course"] == 0.0
+
+
 def test_proximity_reward_grows_as_the_gap_to_a_pedestrian_shrinks() -> None:
     """The graded proximity penalty: 0 beyond proximity_distance, then linear in the gap, the full
     weight per second at contact; off (0) by default, as every other component's value shows."""

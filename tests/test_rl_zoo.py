@@ -29,6 +29,7 @@ def test_rl_zoo_trains_a_few_hundred_steps_and_saves_the_model(tmp_path: Path) -
         "--gym-packages", "dilong_env", "-conf", str(HYPERPARAMS), "-n", "256", "--eval-freq", "-1",
         "-f", str(tmp_path), "--num-threads", "1", "--seed", "0",
         "--hyperparams", "n_envs:2", "n_steps:128", "batch_size:64",
+        "--env-kwargs", 'config:dict(observation=dict(frame="goal"),guidance=dict(type="path"))',
     ]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -36,3 +37,29 @@ def test_rl_zoo_trains_a_few_hundred_steps_and_saves_the_model(tmp_path: Path) -
     assert (run / "DiLongCrowd-v0.zip").is_file()
     assert (run / "DiLongCrowd-v0" / "vecnormalize.pkl").is_file()  # the file's normalize setting
     assert re.search(r"total_timesteps\s*\|\s*256\b", done.stdout)
+
+
+def test_the_hyperparameter_file_holds_train_configs_defaults() -> None:
+    """The file documents itself as TrainConfig's defaults: they must not drift apart."""
+    import yaml
+
+    from agents.train_config import TRAIN_ENV_DEFAULTS, TrainConfig
+
+    text = HYPERPARAMS.read_text()
+    params = yaml.safe_load(text)["DiLongCrowd-v0"]
+    defaults = TrainConfig()
+    for key in ("n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "gae_lambda",
+                "clip_range", "ent_coef"):  # fmt: skip
+        assert params[key] == getattr(defaults, key), key
+    assert params["n_timesteps"] == defaults.total_steps
+    curriculum = params["env_wrapper"][0]["agents.curriculum.GoalCurriculum"]
+    assert curriculum["start_seconds"] == defaults.curriculum_start_seconds
+    assert curriculum["steps"] == defaults.curriculum_steps and curriculum["n_envs"] == defaults.n_envs
+    assert f"log_std_init={defaults.log_std_init}" in params["policy_kwargs"]
+    assert f"net_arch={defaults.net_arch}" in params["policy_kwargs"]
+    assert f"norm_reward={defaults.normalize_reward}" in params["normalize"]
+    # the env settings the command line passes, as the comment shows them
+    kwargs = ",".join(
+        f"{k}=dict({','.join(f'{a}={b!r}' for a, b in v.items())})" for k, v in TRAIN_ENV_DEFAULTS.items()
+    )
+    assert f"config:dict({kwargs})".replace("'", '"') in text

@@ -182,6 +182,7 @@ def ppo_run(tmp_path_factory):
     config = TrainConfig(
         algo="ppo",
         forecast="cv",
+        n_envs=1,
         n_eval_episodes=2,
         eval_freq=256,
         checkpoint_freq=256,
@@ -251,8 +252,8 @@ def test_policy_refuses_an_env_setting_it_was_not_trained_in(ppo_run) -> None:
     policy = SB3Policy.from_path(ppo_run)
     run = json.loads((ppo_run / "train_config.json").read_text())
     for override, key in [
-        ({"observation": {"frame": "goal"}}, "observation.frame"),
-        ({"guidance": {"type": "path"}}, "guidance.type"),
+        ({"observation": {"frame": "world"}}, "observation.frame"),
+        ({"guidance": {"type": "direct"}}, "guidance.type"),
         ({"action": {"max_speed": 1.0}}, "action.max_speed"),
         ({"policy_hz": 10.0}, "policy_hz"),
     ]:

@@ -62,7 +62,12 @@ def _trained_rows(dataset: str, episodes: list, data_root: str | None, seed: int
         run = trained_run_config(path) or {}
         if not run.get("scenes") or not all(s.startswith(f"{dataset}:") for s in run["scenes"]):
             continue
-        config = eval_env_config(episodes, run["forecast"], data_root=data_root, trained_policy=path)
+        # online forecasts: a replay cache would forecast the whole scene first (minutes for
+        # Di-Long on a fresh machine), the demo's few episodes need a few seconds of them
+        online = {"forecast": {"cache": False}}
+        config = eval_env_config(
+            episodes, run["forecast"], data_root=data_root, overrides=online, trained_policy=path
+        )
         env = DiLongCrowdEnv(config=config)
         records = run_episodes(env, resolve_policy(name), episodes, seed=seed, progress=False)
         rows.append({"policy": f"{name} ({run['forecast']})", **aggregate(records, seed=seed)})
