@@ -110,8 +110,10 @@ TRAINED_ENV_KEYS = ("policy_hz",)
 def trained_env_overrides(path: str | Path) -> dict[str, Any]:
     """The observation, action and guidance overrides a trained model's run used (so eval envs match it)."""
     run = _run_config(_model_path(path)) or {}
-    trained = run.get("config", {}).get("env_config", {})
-    return {k: v for k, v in trained.items() if k in TRAINED_ENV_SECTIONS}
+    # the full env config the run trained in (its env_config over TRAIN_ENV_DEFAULTS); runs that
+    # predate it recorded only their own overrides
+    trained = run.get("env_config") or run.get("config", {}).get("env_config", {})
+    return {k: v for k, v in trained.items() if k in (*TRAINED_ENV_SECTIONS, *TRAINED_ENV_KEYS)}
 
 
 def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
