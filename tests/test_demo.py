@@ -16,11 +16,15 @@ def test_demo_on_the_embedded_scene(tmp_path: Path, capsys, monkeypatch, cache_d
     assert summary["scene"]["id"] == "synthetic:plaza" and summary["scene"]["windows_long"] > 0
     names = [r["predictor"] for r in summary["forecasts"]["synthetic"]]
     assert names[:3] == ["cv", "cv-sampled", "linear"]
+    # the planners, then the shipped policies trained on the embedded scene, each with its forecasts
     assert [r["policy"] for r in summary["navigation"]["synthetic"]] == [
         "goal",
         "social-force",
         "forecast-mpc",
+        "ppo-dilong-plaza (dilong)",
+        "ppo-none-plaza (none)",
     ]
+    assert all(0.0 <= r["success_rate"] <= 1.0 for r in summary["navigation"]["synthetic"])
     assert (out / "demo_episode.mp4").stat().st_size > 0 and (out / "demo_episode.png").is_file()
     printed = capsys.readouterr().out
     assert "4/4 forecast-MPC episode video" in printed and "demo finished" in printed
