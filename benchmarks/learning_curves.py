@@ -74,24 +74,13 @@ def load_evaluations(run: str | Path) -> dict[str, list]:
     }
 
 
-def eval_band(curves: Sequence[dict[str, Any]]) -> dict[str, list[float]]:
-    """Mean, lowest and highest held-apart success over runs, at the evaluations all of them reached."""
-    n = min(len(c["eval_steps"]) for c in curves)
-    values = np.array([c["eval_success"][:n] for c in curves], dtype=np.float64).reshape(len(curves), n)
-    return {
-        "steps": list(curves[0]["eval_steps"][:n]),
-        "mean": values.mean(axis=0).tolist() if n else [],
-        "low": values.min(axis=0).tolist() if n else [],
-        "high": values.max(axis=0).tolist() if n else [],
-    }
-
-
-def band(curves: Sequence[dict[str, Any]], measure: str) -> dict[str, list[float]]:
-    """Mean, lowest and highest of ``measure`` over runs, on the bins all of them reached."""
-    n = min(len(c["steps"]) for c in curves)
+def band(curves: Sequence[dict[str, Any]], measure: str, steps: str = "steps") -> dict[str, list[float]]:
+    """Mean, lowest and highest of ``measure`` over runs, at the ``steps`` (the training bins, or
+    ``"eval_steps"`` for the evaluations) all of them reached."""
+    n = min(len(c[steps]) for c in curves)
     values = np.array([c[measure][:n] for c in curves], dtype=np.float64)
     return {
-        "steps": list(curves[0]["steps"][:n]),
+        "steps": list(curves[0][steps][:n]),
         "mean": values.mean(axis=0).tolist(),
         "low": values.min(axis=0).tolist(),
         "high": values.max(axis=0).tolist(),
@@ -128,7 +117,7 @@ def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -
         for label, curves in groups.items():
             if not all(c["eval_steps"] for c in curves):
                 continue
-            b = eval_band(curves)
+            b = band(curves, "eval_success", steps="eval_steps")
             x = np.array(b["steps"]) / 1e3
             ax.plot(x, b["mean"], marker="o", ms=3, color=colours[label], label=label)
             if len(curves) > 1:

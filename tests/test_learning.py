@@ -48,7 +48,7 @@ def _tiny_run(tmp_path: Path, steps: int, **overrides) -> tuple[Path, Episode]:
         forecast="none", n_envs=4, n_steps=64, batch_size=64, n_epochs=5, total_steps=steps,
         learning_rate=1e-3, train_episodes=str(manifest), eval_episodes=str(manifest),
         allow_eval_overlap=True, eval_freq=0, checkpoint_freq=0, out=str(tmp_path / "run"), seed=0,
-        **{"env_config": {"episode": {"protocol": "random"}}, **SMALL_NET, **overrides},
+        env_config={"episode": {"protocol": "random"}}, **SMALL_NET, **overrides,
     )  # fmt: skip
     return train(config, progress=False), episode
 

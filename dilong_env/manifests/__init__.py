@@ -8,8 +8,8 @@
   three videos hold only 16 pedestrian tracks the replace protocol admits (19 before episodes
   needed a free path from start to goal);
 - ``plaza-5-all.json`` (every one of the 123 tracks the replace protocol admits) and
-  ``sdd-test-random-240.json``: the same scenes and protocols with all
-  and 80 episodes per video, so that a success rate's 95 % interval is at most about +-0.07 wide
+  ``sdd-test-random-240.json`` (80 episodes per video): the same scenes and protocols with more
+  episodes, so that a success rate's 95 % interval is at most about +-0.07 wide
   (the 20- and 60-episode manifests give +-0.2 and +-0.12, too wide to tell methods apart).
 
 Each scene's episodes are distinct pedestrian tracks, drawn without replacement from all that the
@@ -39,7 +39,7 @@ MANIFESTS = {
     "plaza-5": (["synthetic:plaza-5"], 20, "replace"),
     "sdd-test": (SDD_TEST_SCENES, 20, "replace"),
     "sdd-test-random": (SDD_TEST_SCENES, 20, "random"),
-    "plaza-5-all": (["synthetic:plaza-5"], 1000, "replace"),
+    "plaza-5-all": (["synthetic:plaza-5"], 1000, "replace"),  # more than it has: all of them
     "sdd-test-random-240": (SDD_TEST_SCENES, 80, "random"),
 }
 
