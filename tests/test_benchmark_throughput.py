@@ -108,8 +108,16 @@ def test_only_runs_the_phases_named(tmp_path: Path, cache_dir: Path) -> None:
     text = (tmp_path / "throughput.md").read_text()
     assert "Predictor latency" in text and "SubprocVecEnv" in text and "Env steps/s" not in text
 
+    # another partial run into the same folder measures its phase and keeps the others' figures
+    earlier = doc
     doc = _run(tmp_path, "--only", "latency")
-    assert doc["plots"] == ["throughput_latency.png"] and "vec_env" not in doc
+    assert doc["phases"] == ["vec_env", "latency"] and doc["kept_phases"] == ["vec_env"]
+    assert doc["vec_env"] == earlier["vec_env"] and doc["latency"] != earlier["latency"]
+    assert any("vec_env kept from the earlier results" in n for n in doc["notes"])
+    _check_verdicts(doc)
+    with pytest.raises(SystemExit) as exit_info:  # a full partial run over --quick results: refused
+        bench.main(["--quiet", "--out", str(tmp_path), "--only", "latency"])
+    assert exit_info.value.code == 2
 
 
 def test_an_unknown_phase_is_an_error(capsys) -> None:

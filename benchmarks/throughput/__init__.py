@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import tempfile
 import time
@@ -45,6 +46,7 @@ from benchmarks.throughput.latency import latency_request, latency_windows, time
 from benchmarks.throughput.report import markdown, plot, ratio_text, targets, verdict
 from benchmarks.throughput.training import train_throughput, training_data
 from predictors.data.root import DataRoot
+from predictors.integrity import verify_json
 
 __all__ = ["NAME", "PHASES", "TARGETS", "Budget", "Target", "main", "markdown", "plot", "targets"]
 
@@ -377,6 +379,39 @@ def _training_line(e: dict, base_threads: int, windows: int) -> str:
 
 
 # --------------------------------------------------------------------------- main
+def _earlier_results(out: Path, phases: list[str], quick: bool) -> dict[str, Any] | None:
+    """The results a partial run (``--only``) keeps the other phases of: ``out/throughput.json``,
+    checked against its signature; None for a whole run or when there are none."""
+    path = out / f"{NAME}.json"
+    if phases == list(PHASES) or not path.is_file():
+        return None
+    earlier = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
+    if bool(earlier.get("quick")) != quick:
+        kind = "--quick" if earlier.get("quick") else "full"
+        raise ValueError(
+            f"{path} holds a {kind} run, and a partial run of the other kind would mix the two in one "
+            "file: run every phase, or pass another --out"
+        )
+    return earlier
+
+
+def _keep_earlier_phases(payload: dict[str, Any], earlier: dict[str, Any], phases: list[str]) -> str | None:
+    """Copy the phases this run did not measure from ``earlier`` into ``payload``; the note saying so."""
+    kept = [p for p in PHASES if p not in phases and p in earlier]
+    for phase in kept:
+        payload[phase] = earlier[phase]
+        for key in ("memory_by_phase_mb", "seconds_by_phase"):
+            if phase in earlier.get(key, {}):
+                payload[key][phase] = earlier[key][phase]
+    payload["phases"] = [p for p in PHASES if p in phases or p in kept]
+    payload["kept_phases"] = kept
+    if not kept:
+        return None
+    machine = earlier.get("machine")
+    where = "" if machine == payload["machine"] else ", on another machine or setup"
+    return f"{', '.join(kept)} kept from the earlier results in {NAME}.json (not rerun{where})"
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.throughput", description=__doc__.splitlines()[0]
@@ -457,6 +492,10 @@ def main(argv: list[str] | None = None) -> int:
         notes.append(f"a partial run: only {', '.join(phases)} (--only)")
     root = data_root if real else None
     ckpt = str(checkpoint) if args.checkpoint else None
+    try:
+        earlier = _earlier_results(args.out, phases, args.quick)  # before the measuring, not after
+    except ValueError as exc:
+        parser.error(str(exc))
     payload: dict[str, Any] = {"benchmark": NAME, "quick": args.quick, "phases": phases}
     memory: dict[str, float] = {}
     seconds: dict[str, float] = {}
@@ -503,6 +542,9 @@ def main(argv: list[str] | None = None) -> int:
     payload["memory_by_phase_mb"] = memory
     payload["seconds_by_phase"] = seconds
     payload["vec_env_worker_peak_rss_mb"] = max(workers) if workers else None
+    kept = _keep_earlier_phases(payload, earlier, phases) if earlier is not None else None
+    if kept:
+        notes.append(kept)
     payload["targets"] = targets(payload)
     payload["notes"] = notes
     args.out.mkdir(parents=True, exist_ok=True)
