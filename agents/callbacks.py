@@ -1,16 +1,40 @@
-"""SB3 callbacks of a training run: manifest-replaying evaluation and a plain tqdm progress bar."""
+"""SB3 callbacks of a training run: manifest-replaying evaluation, checkpoints a run resumes from,
+the episode log and a plain tqdm progress bar."""
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
+import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.vec_env import VecNormalize
+
+#: File names of a checkpoint taken after N env steps (SB3's CheckpointCallback names, prefix "model").
+CHECKPOINT_MODEL = "model_{}_steps.zip"
+CHECKPOINT_NORMALIZATION = "model_vecnormalize_{}_steps.pkl"
+CHECKPOINT_STATE = "model_{}_steps.json"
 
 
 class ManifestEvalCallback(EvalCallback):
     """``EvalCallback`` that rewinds the eval manifest before each evaluation and times it."""
 
     eval_seconds: float = 0.0
+
+    def restore(self, path: str | Path, until: int) -> int:
+        """Take up the evaluations of ``path`` (an earlier segment's evaluations.npz) made at or
+        before ``until`` env steps, so a resumed run's file and best model continue them; how many."""
+        with np.load(path) as data:
+            keep = np.asarray(data["timesteps"]) <= until
+            self.evaluations_timesteps = [int(t) for t in np.asarray(data["timesteps"])[keep]]
+            self.evaluations_results = [list(r) for r in np.asarray(data["results"])[keep]]
+            self.evaluations_length = [list(r) for r in np.asarray(data["ep_lengths"])[keep]]
+            if "successes" in data:
+                self.evaluations_successes = [list(r) for r in np.asarray(data["successes"])[keep]]
+        if self.evaluations_results:
+            self.best_mean_reward = max(float(np.mean(r)) for r in self.evaluations_results)
+            self.last_mean_reward = float(np.mean(self.evaluations_results[-1]))
+        return len(self.evaluations_timesteps)
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
@@ -56,10 +80,10 @@ class EpisodeLogCallback(BaseCallback):
     The file is rewritten atomically at the end of each rollout, so it is never half-written.
     """
 
-    def __init__(self, path: str, verbose: int = 0):
+    def __init__(self, path: str, verbose: int = 0, rows: list[dict] | None = None):
         super().__init__(verbose)
         self.path = path
-        self.rows: list[dict] = []
+        self.rows: list[dict] = list(rows or [])  # an earlier segment's rows, when a run resumes
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
@@ -110,6 +134,80 @@ class EpisodeLogCallback(BaseCallback):
         writer.writeheader()
         writer.writerows(self.rows)
         atomic_write_text(self.path, buf.getvalue())
+
+
+def read_episode_log(path: str | Path, until: int) -> list[dict]:
+    """The rows of an episode log (``logs/episodes.csv``) up to ``until`` env steps, as
+    `EpisodeLogCallback` holds them (a resumed run drops the episodes after its checkpoint)."""
+    import csv
+
+    types = {"timesteps": int, "env": int, "length": int, "return": float, "mean_speed": float,
+             "mean_abs_action": float, "action_saturation": float}  # fmt: skip
+    flags = ("success", "collision", "timeout")
+    rows = []
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            out: dict = {k: types[k](v) if k in types else v for k, v in row.items()}
+            out.update({k: row[k] == "True" for k in flags})
+            out["time_s"] = float(row["time_s"]) if row["time_s"] else None
+            if out["timesteps"] <= until:
+                rows.append(out)
+    return rows
+
+
+class RunCheckpointCallback(BaseCallback):
+    """Every ``save_freq`` calls (x n_envs env steps) a checkpoint a run resumes from (`agents.train`).
+
+    ``checkpoints/model_<N>_steps.zip``, the VecNormalize statistics beside it when the run
+    normalises, and ``model_<N>_steps.json`` (steps, learn() and evaluation seconds so far), each written
+    atomically with a ``.sha256`` sidecar, the state file last: a checkpoint counts only once its
+    state file exists, so a kill mid-write leaves the previous one to resume from. The episode log
+    is flushed first, so it holds every episode up to the checkpoint.
+    """
+
+    def __init__(self, save_freq: int, folder: str | Path, seconds_before: tuple[float, float] = (0.0, 0.0),
+                 episode_log: EpisodeLogCallback | None = None, evaluator: ManifestEvalCallback | None = None,
+                 verbose: int = 0):  # fmt: skip
+        super().__init__(verbose)
+        self.save_freq = int(save_freq)
+        self.folder = Path(folder)
+        self.seconds_before = seconds_before  # (learn(), evaluation) seconds of earlier segments
+        self.episode_log = episode_log
+        self.evaluator = evaluator
+
+    def _on_training_start(self) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq == 0:
+            self.save()
+        return True
+
+    def save(self) -> Path:
+        """Write the checkpoint of now; its state file's path."""
+        from predictors.atomic import atomic_path, atomic_write_json
+        from predictors.integrity import write_sidecar
+
+        steps = int(self.num_timesteps)
+        if self.episode_log is not None:
+            self.episode_log.write()
+        model = self.folder / CHECKPOINT_MODEL.format(steps)
+        with atomic_path(model, suffix=".zip") as tmp:
+            self.model.save(tmp)
+        write_sidecar(model)
+        venv = self.model.get_vec_normalize_env()
+        if isinstance(venv, VecNormalize):
+            stats = self.folder / CHECKPOINT_NORMALIZATION.format(steps)
+            with atomic_path(stats) as tmp:
+                venv.save(str(tmp))
+            write_sidecar(stats)
+        state = self.folder / CHECKPOINT_STATE.format(steps)
+        learn = self.seconds_before[0] + time.perf_counter() - self._start
+        evaluation = self.seconds_before[1] + (self.evaluator.eval_seconds if self.evaluator else 0.0)
+        atomic_write_json(state, {"timesteps": steps, "learn_seconds": learn, "eval_seconds": evaluation})
+        write_sidecar(state)
+        return state
 
 
 class ThreadSplitCallback(BaseCallback):

@@ -8,15 +8,63 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from predictors.cli import add_data_root, json_object
 from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
+if TYPE_CHECKING:
+    from agents.train_config import TrainConfig
+
+
+#: ``dilong agent train`` flags that fix a run's settings: a resumed run takes them from its folder.
+RUN_SETTING_FLAGS = ("algo", "forecast", "scenes", "eval_episodes", "n_envs", "seed", "residual",
+                     "residual_scale", "env_config")  # fmt: skip
+
 
 def cmd_agent_train(args: argparse.Namespace) -> int:
-    from agents.evaluation import resolve_manifest
     from agents.train import train
+
+    overrides = json_object(args.overrides, "--overrides", '{"learning_rate": 1e-4}')
+    saved = args.out / "train_config.json" if args.resume and args.out else None
+    if args.resume and args.out is None:
+        raise ValueError("--resume needs --out, the folder of the run to continue")
+    if saved is not None and saved.is_file():
+        config = _resumed_config(args, saved, overrides)
+    else:
+        config = _new_config(args, overrides)
+    out = train(config, progress=not args.quiet, resume=args.resume)
+    print(f"model, logs and stats in {out}")
+    return 0
+
+
+def _resumed_config(args: argparse.Namespace, saved: Path, overrides: dict) -> TrainConfig:
+    """The saved config of the run in ``--out``, with the new --steps / --workers / --data-root and
+    --overrides (`agents.train` refuses any that a resumed run may not change)."""
+    import json
+
+    from agents.train_config import TrainConfig
+
+    given = [f"--{dest.replace('_', '-')}" for dest in RUN_SETTING_FLAGS if getattr(args, dest) is not None]
+    if given:
+        raise ValueError(
+            f"--resume continues the run in {args.out} with the settings in {saved}; drop {given} "
+            "(--steps, --workers, --data-root and --overrides may change)"
+        )
+    fields = json.loads(saved.read_text())["config"]
+    if args.steps is not None:
+        fields["total_steps"] = args.steps
+    if args.workers is not None:
+        fields["workers"] = args.workers
+    if args.data_root is not None:
+        fields["data_root"] = DataRoot.resolve(args.data_root).config_value
+    return TrainConfig.from_dict({**fields, **overrides, "out": str(args.out)})
+
+
+def _new_config(args: argparse.Namespace, overrides: dict) -> TrainConfig:
+    """The config of a new run: the flags, the --overrides, TrainConfig's defaults for the rest."""
+    from agents.evaluation import resolve_manifest
     from agents.train_config import TrainConfig
 
     fields = {
@@ -34,16 +82,12 @@ def cmd_agent_train(args: argparse.Namespace) -> int:
         "residual": args.residual,
         "residual_scale": args.residual_scale,
     }
-    overrides = json_object(args.overrides, "--overrides", '{"learning_rate": 1e-4}')
     clash = sorted(set(overrides) & set(fields))
     if clash:
         raise ValueError(f"--overrides may not set {clash}: use their own flags")
     # flags left out take TrainConfig's documented defaults
-    fields = {k: v for k, v in fields.items() if not (k in ("n_envs", "total_steps") and v is None)}
-    config = TrainConfig.from_dict({**fields, **overrides})
-    out = train(config, progress=not args.quiet)
-    print(f"model, logs and stats in {out}")
-    return 0
+    fields = {k: v for k, v in fields.items() if v is not None}
+    return TrainConfig.from_dict({**fields, **overrides})
 
 
 def cmd_agent_eval(args: argparse.Namespace) -> int:
@@ -104,9 +148,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``agent`` to the ``dilong`` command's subparsers."""
     agent = sub.add_parser("agent", help="navigation policies").add_subparsers(dest="action", required=True)
     p = agent.add_parser("train", help="train an SB3 policy on forecast-aware observations")
-    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
-    p.add_argument("--forecast", choices=["none", "cv", "cv-sampled", "oracle", "dilong"], default="cv")
-    p.add_argument("--scenes", nargs="+", default=["synthetic:plaza"], help="training scene ids or globs")
+    # run settings default to None, i.e. TrainConfig's defaults, so --resume can tell what was given
+    p.add_argument("--algo", choices=["ppo", "sac"], default=None, help="default ppo")
+    forecasts = ["none", "cv", "cv-sampled", "oracle", "dilong"]
+    p.add_argument("--forecast", choices=forecasts, default=None, help="default cv")
+    p.add_argument(
+        "--scenes", nargs="+", default=None, help="training scene ids or globs (default synthetic:plaza)"
+    )
     p.add_argument(
         "--eval-episodes",
         default=None,
@@ -114,10 +162,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--n-envs", type=int, default=None, help="envs stepped together (default 16)")
     p.add_argument(
-        "--workers", type=int, default=1, help="processes the envs are spread over (default 1: this one)"
+        "--workers", type=int, default=None, help="processes the envs are spread over (default 1: this one)"
     )
     p.add_argument("--steps", type=int, default=None, help="total env steps (default 1,000,000)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="default 0")
     p.add_argument(
         "--residual",
         choices=["goal", "social-force", "forecast-mpc"],
@@ -125,7 +173,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="learn a correction to this planner's action instead of the whole action (residual RL)",
     )
     p.add_argument(
-        "--residual-scale", type=float, default=1.0, help="the correction's scale, in [-1, 1] action units"
+        "--residual-scale",
+        type=float,
+        default=None,
+        help="the correction's scale, in [-1, 1] action units (default 1.0)",
     )
     p.add_argument(
         "--out", type=Path, default=None, help="run folder (default: runs/<algo>-<forecast>-seed<S>)"
@@ -135,6 +186,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--overrides",
         default=None,
         help='TrainConfig fields as JSON (see agents.train_config), e.g. {"learning_rate": 1e-4}',
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its newest checkpoint with its own settings (or train a "
+        "finished run further to a larger --steps); starts it if --out holds none",
     )
     add_data_root(p)
     p.add_argument("--quiet", action="store_true")
@@ -163,7 +220,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "sdd-test-random, sdd-test-random-240)",
     )
     p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="default 0")
     p.add_argument("--env-config", default=None, help="env config overrides as JSON")
     p.add_argument("--json", type=Path, default=None, help="aggregate JSON (the JSONL goes beside it)")
     add_data_root(p)

@@ -6,7 +6,8 @@ the first ``seconds`` of its pedestrian's track (`DiLongCrowdEnv.shortened_episo
 where that pedestrian was then, a point it reached) and lets ``seconds`` grow linearly from
 ``start_seconds`` to the whole track over ``steps`` env steps of the run. Evaluation episodes
 (manifests) are never cut. The run's progress is counted per env and scaled by the number of
-envs stepped together, so every worker follows the same schedule without talking to the others.
+envs stepped together, so every worker follows the same schedule without talking to the others;
+``done_steps`` are run steps already taken before this env was made (a resumed run).
 """
 
 from __future__ import annotations
@@ -19,22 +20,23 @@ import gymnasium as gym
 class GoalCurriculum(gym.Wrapper):
     """Cut sampled episodes to a goal horizon that grows from ``start_seconds`` over ``steps`` run steps."""
 
-    def __init__(self, env: gym.Env, start_seconds: float, steps: int, n_envs: int = 1):
+    def __init__(self, env: gym.Env, start_seconds: float, steps: int, n_envs: int = 1, done_steps: int = 0):
         super().__init__(env)
-        if start_seconds <= 0 or steps < 1 or n_envs < 1:
+        if start_seconds <= 0 or steps < 1 or n_envs < 1 or done_steps < 0:
             raise ValueError(
-                f"curriculum needs start_seconds > 0, steps >= 1 and n_envs >= 1, got {start_seconds}, "
-                f"{steps}, {n_envs}"
+                f"curriculum needs start_seconds > 0, steps >= 1, n_envs >= 1 and done_steps >= 0, got "
+                f"{start_seconds}, {steps}, {n_envs}, {done_steps}"
             )
         self.start_seconds = float(start_seconds)
         self.steps = int(steps)
         self.n_envs = int(n_envs)
+        self.done_steps = int(done_steps)
         self.local_steps = 0
 
     @property
     def progress(self) -> float:
         """The share of the schedule done, in [0, 1] (run steps ~ this env's steps x n_envs)."""
-        return min(1.0, self.local_steps * self.n_envs / self.steps)
+        return min(1.0, (self.done_steps + self.local_steps * self.n_envs) / self.steps)
 
     def horizon(self) -> float | None:
         """The goal horizon in seconds now; None once the schedule is done (whole tracks)."""

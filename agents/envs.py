@@ -100,7 +100,7 @@ def build_vec_env(
     episodes: list[Episode] | None = None,
     residual: str | None = None,
     residual_scale: float = 1.0,
-    curriculum: tuple[float, int] | None = None,
+    curriculum: tuple[float, int] | tuple[float, int, int] | None = None,
 ) -> VecEnv:
     """``VecMonitor`` over ``n_envs`` copies of the env, stepped in ``workers`` processes.
 
@@ -109,7 +109,8 @@ def build_vec_env(
 
     ``episodes`` replays a manifest in order (`ManifestEpisodes`); ``residual`` names the planner
     whose action the policy's action corrects (`agents.residual.ResidualAction`); ``curriculum``
-    = (start seconds, steps) cuts sampled goals short at first (`agents.curriculum.GoalCurriculum`).
+    = (start seconds, steps[, steps already done]) cuts sampled goals short at first
+    (`agents.curriculum.GoalCurriculum`).
     """
     if episodes is None and residual is None and curriculum is None:
         # gym.make by reference keeps the worker's pickle small and free of this module
@@ -131,12 +132,13 @@ def _wrapped_env(
     episodes: list[Episode] | None,
     residual: str | None,
     residual_scale: float,
-    curriculum: tuple[float, int] | None = None,
+    curriculum: tuple[float, int] | tuple[float, int, int] | None = None,
     n_envs: int = 1,
 ) -> gym.Env:
     env = gym.make(ENV_NAME, config=env_config)
     if curriculum is not None:
-        env = GoalCurriculum(env, curriculum[0], curriculum[1], n_envs)
+        start, steps, *done = curriculum
+        env = GoalCurriculum(env, start, steps, n_envs, *done)
     if episodes is not None:
         env = ManifestEpisodes(env, episodes)
     if residual is not None:

@@ -15,7 +15,17 @@ result and runs it through the planners' evaluator. A run folder holds::
     train_stats.json     timesteps, wall time of learn() and env steps/s
     logs/progress.csv    SB3's logger (plus TensorBoard event files when tensorboard is installed)
     logs/episodes.csv    one row per finished training episode (`agents.callbacks.EpisodeLogCallback`)
-    eval/evaluations.npz, best/best_model.zip, checkpoints/model_<steps>_steps.zip
+    eval/evaluations.npz, best/best_model.zip
+    checkpoints/         model_<N>_steps.zip (+ VecNormalize statistics, state .json, sidecars)
+
+A run is resumable (``train(config, resume=True)``, ``dilong agent train --resume``): it goes on
+from its newest complete checkpoint, or from its final model with a larger ``total_steps`` (more
+budget for a finished run), with its own settings (only `RESUMABLE_FIELDS` may change). The
+episode log, the evaluations and the best model continue from the checkpoint; the curriculum
+takes up its schedule there; learn() seconds add up. Unlike Di-Long's training a resumed run is
+not bitwise the uninterrupted one: the episodes in flight at the checkpoint start afresh, with
+the envs seeded by (seed, checkpoint steps). A folder that holds a run is never trained into
+again without ``resume``.
 
 Default train / eval split (`predictors.data.catalog.scene_split`): the embedded scene trains on
 ``synthetic:plaza`` and evaluates on ``synthetic:plaza-5`` (another seed of the generator, i.e.
@@ -27,9 +37,12 @@ tests on 00-06. Evaluation scenes never overlap the training scenes unless ``all
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
+import os
 import platform
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,24 +52,105 @@ import stable_baselines3
 import torch as th
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from agents.callbacks import EpisodeLogCallback, ManifestEvalCallback, ThreadSplitCallback, TqdmCallback
+from agents.callbacks import (
+    CHECKPOINT_MODEL,
+    CHECKPOINT_NORMALIZATION,
+    EpisodeLogCallback,
+    ManifestEvalCallback,
+    RunCheckpointCallback,
+    ThreadSplitCallback,
+    TqdmCallback,
+    read_episode_log,
+)
 from agents.envs import ENV_NAME, build_vec_env, default_eval_scenes, generate_eval_episodes, make_env_config
 from agents.features import CrowdFeaturesExtractor
-from agents.train_config import TrainConfig
+from agents.train_config import ALGOS, TrainConfig
 from dilong_env.episodes import Episode, read_manifest, write_manifest
 from predictors.atomic import atomic_path, atomic_write_json
 from predictors.data import catalog
 from predictors.data.root import DataRoot
-from predictors.integrity import write_sidecar
+from predictors.integrity import verify_sidecar, write_sidecar
 
 log = logging.getLogger(__name__)
 
 #: The VecNormalize statistics of a run, beside its model.zip (applied when the policy is loaded).
 NORMALIZATION_FILE = "vecnormalize.pkl"
+#: TrainConfig fields a resumed run may change: how long it trains and how it is run and logged.
+RESUMABLE_FIELDS = (
+    "total_steps", "workers", "start_method", "eval_freq", "checkpoint_freq", "device",
+    "torch_threads", "verbose", "data_root", "out",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """Where a run can go on from: a model after ``steps`` env steps and what it had spent."""
+
+    steps: int
+    model: Path
+    normalization: Path | None  # VecNormalize statistics, when the run normalises
+    learn_seconds: float
+    eval_seconds: float
+
+
+def latest_checkpoint(out: str | Path) -> Checkpoint | None:
+    """A run folder's newest complete checkpoint: its final model when it finished (train_stats.json
+    written), else the newest ``checkpoints/model_<N>_steps.json``; None if it has neither."""
+    out = Path(out)
+    found: list[Checkpoint] = []
+    stats = out / "train_stats.json"
+    if stats.is_file() and (out / "model.zip").is_file():
+        data = json.loads(stats.read_text())
+        found.append(Checkpoint(
+            int(data["total_timesteps"]), out / "model.zip", _existing(out / NORMALIZATION_FILE),
+            float(data["learn_seconds"]), float(data.get("eval_seconds", 0.0)),
+        ))  # fmt: skip
+    for state in (out / "checkpoints").glob("model_*_steps.json"):
+        verify_sidecar(state, required=True)
+        data = json.loads(state.read_text())
+        steps = int(data["timesteps"])
+        found.append(Checkpoint(
+            steps, state.parent / CHECKPOINT_MODEL.format(steps),
+            _existing(state.parent / CHECKPOINT_NORMALIZATION.format(steps)),
+            float(data["learn_seconds"]), float(data.get("eval_seconds", 0.0)),
+        ))  # fmt: skip
+    return max(found, key=lambda c: c.steps, default=None)
+
+
+def _existing(path: Path) -> Path | None:
+    return path if path.exists() else None
+
+
+def _previous_run(out: Path, config: TrainConfig, resume: bool) -> Checkpoint | None:
+    """The checkpoint ``config`` goes on from (None: start afresh), or why it may not train into ``out``."""
+    saved_file = out / "train_config.json"
+    if not saved_file.is_file():
+        return None
+    if not resume:
+        raise ValueError(
+            f"{out} already holds a training run ({saved_file.name}); pass --resume (resume=True) to "
+            "continue it, or a larger --steps with --resume to train it further, or choose another --out"
+        )
+    saved = TrainConfig.from_dict(json.loads(saved_file.read_text())["config"]).to_dict()
+    new = config.to_dict()
+    changed = [k for k in new if k not in RESUMABLE_FIELDS and new[k] != saved[k]]
+    if changed:
+        diffs = ", ".join(f"{k} {saved[k]!r} (now {new[k]!r})" for k in changed)
+        raise ValueError(
+            f"--resume: the run in {out} was trained with {diffs}; a resumed run keeps its settings "
+            f"and may change only {list(RESUMABLE_FIELDS)}"
+        )
+    previous = latest_checkpoint(out)
+    if previous is not None and previous.steps > config.total_steps:
+        raise ValueError(
+            f"--resume: the run in {out} has already taken {previous.steps:,} env steps, more than "
+            f"total_steps={config.total_steps:,}; ask for at least that many"
+        )
+    return previous
 
 
 def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
@@ -130,13 +224,20 @@ def _eval_setup(
     return episodes, eval_scenes, meta
 
 
-def train(config: TrainConfig, progress: bool = True) -> Path:
+def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> Path:
     """Train an agent as ``config`` says; return the run folder (model.zip, configs, stats).
 
-    With ``n_envs > 1`` the workers start by forkserver or spawn, which re-import the calling
-    script: call ``train`` under ``if __name__ == "__main__":`` there.
+    ``resume`` continues the run already in the folder (see the module docstring), or starts it
+    when there is none; without it a folder holding a run is refused. With ``workers > 1`` the
+    workers start by forkserver or spawn, which re-import the calling script: call ``train`` under
+    ``if __name__ == "__main__":`` there.
     """
     out = config.run_dir
+    previous = _previous_run(out, config, resume)
+    if previous is not None and previous.steps >= config.total_steps and previous.model == out / "model.zip":
+        log.warning("the run in %s has trained %s env steps already: nothing to do", out, previous.steps)
+        return out
+    done = previous.steps if previous is not None else 0
     out.mkdir(parents=True, exist_ok=True)
     root = DataRoot.resolve(config.data_root)  # the envs get the config's string and resolve it themselves
     train_scenes = catalog.expand_scenes(config.scenes, root)
@@ -173,7 +274,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         curriculum = (
             None
             if config.curriculum_start_seconds is None
-            else (config.curriculum_start_seconds, config.curriculum_steps)
+            else (config.curriculum_start_seconds, config.curriculum_steps, done)
         )
         train_episodes = read_manifest(config.train_episodes) if config.train_episodes else None
         env = build_vec_env(
@@ -183,39 +284,26 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         eval_env = build_vec_env(eval_env_config, 1, episodes=episodes, **residual)
         eval_env.seed(config.eval_seed)
         env, eval_env = _normalized(config, env, eval_env)
-        model = build_model(config, env)
+        if previous is None:
+            model = build_model(config, env)
+        else:
+            env, model = _restored(config, previous, env)
+        if previous is not None and (out / "logs" / "progress.csv").is_file():
+            # SB3's CSV logger starts its file afresh: the earlier segments' log stays beside it
+            os.replace(out / "logs" / "progress.csv", out / "logs" / f"progress_before_resume_at_{done}.csv")
         model.set_logger(configure(str(out / "logs"), formats))
-        cloning = _clone(config, env_config, model, progress) if config.bc_teacher else None
-        callbacks: list[BaseCallback] = [EpisodeLogCallback(str(out / "logs" / "episodes.csv"))]
-        if config.workers > 1:
-            # the workers own the cores while they step; the update may use torch_threads of them
-            callbacks.append(ThreadSplitCallback(collect=1, update=th.get_num_threads()))
-        evaluator = None
-        if config.eval_freq > 0:
-            evaluator = ManifestEvalCallback(
-                eval_env,
-                n_eval_episodes=len(episodes),
-                eval_freq=max(1, config.eval_freq // config.n_envs),
-                log_path=str(out / "eval"),
-                best_model_save_path=str(out / "best"),
-                deterministic=True,
-                verbose=config.verbose,
-            )
-            callbacks.append(evaluator)
-        if config.checkpoint_freq > 0:
-            callbacks.append(
-                CheckpointCallback(
-                    max(1, config.checkpoint_freq // config.n_envs),
-                    str(out / "checkpoints"),
-                    "model",
-                    save_vecnormalize=True,
-                )
-            )
-        if progress and not rich_bar:
-            callbacks.append(TqdmCallback())
+        cloning = _clone(config, env_config, model, progress) if config.bc_teacher and not previous else None
+        bar = progress and not rich_bar
+        callbacks, evaluator = _callbacks(config, out, previous, eval_env, len(episodes), bar)
+        before = (previous.learn_seconds, previous.eval_seconds) if previous is not None else (0.0, 0.0)
         start = time.perf_counter()
-        model.learn(config.total_steps, callback=CallbackList(callbacks), progress_bar=rich_bar)
-        wall = time.perf_counter() - start
+        model.learn(
+            config.total_steps - done,
+            callback=CallbackList(callbacks),
+            progress_bar=rich_bar,
+            reset_num_timesteps=previous is None,
+        )
+        wall = before[0] + time.perf_counter() - start
         torch_threads = th.get_num_threads()
     finally:
         th.set_num_threads(threads)
@@ -229,7 +317,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         with atomic_path(out / NORMALIZATION_FILE) as tmp:
             env.save(str(tmp))
         write_sidecar(out / NORMALIZATION_FILE)
-    eval_seconds = evaluator.eval_seconds if evaluator is not None else 0.0
+    eval_seconds = before[1] + (evaluator.eval_seconds if evaluator is not None else 0.0)
     steps = int(model.num_timesteps)
     atomic_write_json(
         out / "train_stats.json",
@@ -249,9 +337,83 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
             "torch_threads": torch_threads,
             "tensorboard": tensorboard,
             "behaviour_cloning": cloning,
+            "resumed_from": done or None,  # env steps of the checkpoint this segment went on from
         },
     )
     return out
+
+
+def _restored(config: TrainConfig, previous: Checkpoint, env: VecEnv) -> tuple[VecEnv, BaseAlgorithm]:
+    """The training env (with the checkpoint's VecNormalize statistics) and the checkpoint's model.
+
+    Both files are checked against their sidecars first. The model's generators and the envs
+    are seeded by (seed, checkpoint steps), so a resumed segment is reproducible from its checkpoint.
+    """
+    verify_sidecar(previous.model, required=True)
+    if isinstance(env, VecNormalize):
+        if previous.normalization is None:
+            raise ValueError(
+                f"--resume: {previous.model} has no VecNormalize statistics beside it, but the run "
+                "normalises; its checkpoint is incomplete"
+            )
+        verify_sidecar(previous.normalization, required=True)
+        env = VecNormalize.load(str(previous.normalization), env.venv)
+        env.training = True
+    model = ALGOS[config.algo].load(previous.model, env=env, device=config.device)
+    if int(model.num_timesteps) != previous.steps:
+        raise ValueError(
+            f"--resume: {previous.model} holds a model after {model.num_timesteps:,} env steps, not the "
+            f"{previous.steps:,} its checkpoint records"
+        )
+    model.set_random_seed(config.seed + previous.steps)
+    return env, model
+
+
+def _callbacks(
+    config: TrainConfig,
+    out: Path,
+    previous: Checkpoint | None,
+    eval_env: VecEnv,
+    n_eval_episodes: int,
+    tqdm_bar: bool,
+) -> tuple[list[BaseCallback], ManifestEvalCallback | None]:
+    """A run's callbacks (episode log, thread split, evaluation, checkpoints, progress bar) and its
+    evaluator; a resumed run's log and evaluations continue from ``previous``."""
+    done = previous.steps if previous is not None else 0
+    episode_file = out / "logs" / "episodes.csv"
+    rows = read_episode_log(episode_file, done) if done and episode_file.is_file() else None
+    episode_log = EpisodeLogCallback(str(episode_file), rows=rows)
+    callbacks: list[BaseCallback] = [episode_log]
+    if config.workers > 1:
+        # the workers own the cores while they step; the update may use torch_threads of them
+        callbacks.append(ThreadSplitCallback(collect=1, update=th.get_num_threads()))
+    evaluator = None
+    if config.eval_freq > 0:
+        evaluator = ManifestEvalCallback(
+            eval_env,
+            n_eval_episodes=n_eval_episodes,
+            eval_freq=max(1, config.eval_freq // config.n_envs),
+            log_path=str(out / "eval"),
+            best_model_save_path=str(out / "best"),
+            deterministic=True,
+            verbose=config.verbose,
+        )
+        if done and (out / "eval" / "evaluations.npz").is_file():
+            evaluator.restore(out / "eval" / "evaluations.npz", done)
+        callbacks.append(evaluator)
+    if config.checkpoint_freq > 0:
+        callbacks.append(
+            RunCheckpointCallback(
+                max(1, config.checkpoint_freq // config.n_envs),
+                out / "checkpoints",
+                seconds_before=(previous.learn_seconds, previous.eval_seconds) if previous else (0.0, 0.0),
+                episode_log=episode_log,
+                evaluator=evaluator,
+            )
+        )
+    if tqdm_bar:
+        callbacks.append(TqdmCallback())
+    return callbacks, evaluator
 
 
 def _clone(config: TrainConfig, env_config: dict[str, Any], model: BaseAlgorithm, progress: bool) -> dict:

@@ -16,11 +16,12 @@ from benchmarks.grid.jobs import Job, Resources
 
 
 def train_agent(config: dict[str, Any]) -> dict[str, Any]:
-    """Train one SB3 agent (`agents.train.train`) as ``config`` (a `TrainConfig` dict) says."""
+    """Train one SB3 agent (`agents.train.train`) as ``config`` (a `TrainConfig` dict) says; a job
+    retried after a kill goes on from the run's newest checkpoint."""
     from agents.train import train
     from agents.train_config import TrainConfig
 
-    out = train(TrainConfig.from_dict(config), progress=False)
+    out = train(TrainConfig.from_dict(config), progress=False, resume=True)
     return {"run": str(out), "model": str(out / "model.zip")}
 
 

@@ -1,0 +1,137 @@
+"""Resuming an SB3 training run: a finished run trains further, a killed one goes on from its newest
+checkpoint with its logs continued, a resumed segment is reproducible, and what may not resume is
+refused by name."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3 import PPO
+
+from agents.curriculum import GoalCurriculum
+from agents.train import latest_checkpoint, train
+from agents.train_config import TrainConfig
+from benchmarks.cli.main import main
+from dilong_env.env import DiLongCrowdEnv
+from dilong_env.episodes import write_manifest
+from predictors.integrity import ChecksumError
+from tests.test_learning import SMALL_NET, _near_goal_episode
+
+ROLLOUT = 256  # 4 envs x 64 steps
+
+
+def _config(tmp_path: Path, steps: int, **overrides) -> TrainConfig:
+    manifest = tmp_path / "one.json"
+    if not manifest.is_file():
+        write_manifest(manifest, [_near_goal_episode()])
+    fields = dict(
+        forecast="none", n_envs=4, n_steps=64, batch_size=64, n_epochs=2, total_steps=steps,
+        train_episodes=str(manifest), eval_episodes=str(manifest), allow_eval_overlap=True,
+        eval_freq=ROLLOUT, checkpoint_freq=ROLLOUT, out=str(tmp_path / "run"), seed=0,
+        normalize_obs_keys=["robot"], env_config={"episode": {"protocol": "random"}}, **SMALL_NET,
+    )  # fmt: skip
+    return TrainConfig(**{**fields, **overrides})
+
+
+def _episode_steps(run: Path) -> list[int]:
+    with open(run / "logs" / "episodes.csv", newline="") as f:
+        return [int(row["timesteps"]) for row in csv.DictReader(f)]
+
+
+def _stats(run: Path) -> dict:
+    return json.loads((run / "train_stats.json").read_text())
+
+
+def _kill_after_checkpoint(run: Path, steps: int) -> None:
+    """What a kill leaves: no final model or stats, and no checkpoint after ``steps``."""
+    for name in ("model.zip", "vecnormalize.pkl"):
+        (run / name).unlink()
+        (run / f"{name}.sha256").unlink()
+    (run / "train_stats.json").unlink()
+    for path in (run / "checkpoints").iterdir():
+        if int(path.name.split("_")[-2]) > steps:
+            path.unlink()
+
+
+def test_a_finished_run_trains_further_and_its_logs_continue(tmp_path: Path) -> None:
+    run = train(_config(tmp_path, 2 * ROLLOUT), progress=False)
+    first = _stats(run)
+    before = _episode_steps(run)
+    assert first["resumed_from"] is None and latest_checkpoint(run).steps == 2 * ROLLOUT
+    train(_config(tmp_path, 4 * ROLLOUT), progress=False, resume=True)
+    stats = _stats(run)
+    assert stats["total_timesteps"] == 4 * ROLLOUT and stats["resumed_from"] == 2 * ROLLOUT
+    assert stats["learn_seconds"] > first["learn_seconds"]
+    after = _episode_steps(run)
+    assert after[: len(before)] == before and len(after) > len(before) and after == sorted(after)
+    with np.load(run / "eval" / "evaluations.npz") as data:
+        assert list(data["timesteps"]) == [ROLLOUT * k for k in (1, 2, 3, 4)]
+    assert PPO.load(run / "model.zip").num_timesteps == 4 * ROLLOUT
+    saved = json.loads((run / "train_config.json").read_text())["config"]
+    assert saved["total_steps"] == 4 * ROLLOUT
+    # asked again for what it has: nothing to do, nothing rewritten
+    stamp = (run / "model.zip").stat().st_mtime_ns
+    train(_config(tmp_path, 4 * ROLLOUT), progress=False, resume=True)
+    assert (run / "model.zip").stat().st_mtime_ns == stamp
+
+
+def test_a_killed_run_goes_on_from_its_newest_checkpoint_reproducibly(tmp_path: Path) -> None:
+    run = train(_config(tmp_path, 3 * ROLLOUT), progress=False)
+    killed_log = _episode_steps(run)
+    _kill_after_checkpoint(run, ROLLOUT)
+    assert latest_checkpoint(run).steps == ROLLOUT
+    twin = tmp_path / "twin"
+    shutil.copytree(run, twin)
+    train(_config(tmp_path, 3 * ROLLOUT), progress=False, resume=True)
+    train(_config(tmp_path, 3 * ROLLOUT, out=str(twin)), progress=False, resume=True)
+    assert _stats(run)["resumed_from"] == ROLLOUT
+    steps = _episode_steps(run)
+    # the killed segment's episodes after the checkpoint were dropped, not left beside the new ones
+    assert steps == sorted(steps) and steps[-1] > ROLLOUT
+    assert [s for s in steps if s <= ROLLOUT] == [s for s in killed_log if s <= ROLLOUT]
+    assert (run / "logs" / f"progress_before_resume_at_{ROLLOUT}.csv").is_file()
+    a, b = PPO.load(run / "model.zip"), PPO.load(twin / "model.zip")
+    for (name, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items(), strict=True):
+        assert np.array_equal(x.numpy(), y.numpy()), name
+
+
+def test_what_may_not_resume_is_refused_by_name(tmp_path: Path) -> None:
+    run = train(_config(tmp_path, ROLLOUT), progress=False)
+    with pytest.raises(ValueError, match="already holds a training run"):
+        train(_config(tmp_path, 2 * ROLLOUT), progress=False)
+    with pytest.raises(ValueError, match=r"trained with seed 0 \(now 1\)"):
+        train(_config(tmp_path, 2 * ROLLOUT, seed=1), progress=False, resume=True)
+    with pytest.raises(ValueError, match="has already taken 256 env steps, more than total_steps=128"):
+        train(_config(tmp_path, ROLLOUT // 2), progress=False, resume=True)
+    checkpoint = run / "checkpoints" / f"model_{ROLLOUT}_steps.zip"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:-1] + b"x")
+    _kill_after_checkpoint(run, ROLLOUT)
+    with pytest.raises(ChecksumError, match=checkpoint.name):
+        train(_config(tmp_path, 2 * ROLLOUT), progress=False, resume=True)
+
+
+def test_the_cli_resumes_with_the_runs_own_settings(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    train(_config(tmp_path, ROLLOUT), progress=False)
+    run = tmp_path / "run"
+    base = ["agent", "train", "--resume", "--out", str(run), "--quiet"]
+    assert main([*base, "--forecast", "cv"]) == 2
+    assert "drop ['--forecast']" in capsys.readouterr().err
+    assert main(["agent", "train", "--out", str(run), "--quiet"]) == 2
+    assert "already holds a training run" in capsys.readouterr().err
+    assert main([*base, "--steps", str(2 * ROLLOUT)]) == 0
+    assert _stats(run)["total_timesteps"] == 2 * ROLLOUT
+
+
+def test_the_curriculum_takes_up_its_schedule_where_a_run_resumes() -> None:
+    env = DiLongCrowdEnv(config={"predictor": "none", "observation": {"type": "kinematics"}})
+    assert GoalCurriculum(env, 5.0, 1000, n_envs=10, done_steps=500).progress == 0.5
+    resumed = GoalCurriculum(env, 5.0, 1000, n_envs=10, done_steps=500)
+    resumed.local_steps = 50  # 500 more run steps: the schedule is done
+    assert resumed.horizon() is None
+    with pytest.raises(ValueError, match="done_steps >= 0"):
+        GoalCurriculum(env, 5.0, 1000, done_steps=-1)
