@@ -11,6 +11,8 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
        (per sample, H*2 -> forecast_dim), then   /
        summed over S with forecast_weights -----/
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
+    (forecast_conflict=True: each agent's row also carries `CONFLICT_DIM` numbers of where its
+     forecast samples pass the robot if the robot keeps its velocity: see `_conflict`)
     (joint=True: each agent's row also carries the robot state, relative velocity, distance and
      the time and distance of closest approach at constant velocities, the two distances also in
      metres capped at 5 m so the range where collisions are decided spans inputs of order 1, and
@@ -51,6 +53,12 @@ JOINT_DIM = 11 + ROBOT_DIM
 #: order 1 across the 0-5 m where collisions are decided (divided by ``distance_scale`` the same
 #: range spans 0-0.5, too fine a difference for the encoder to learn avoidance from quickly).
 NEAR_RANGE_M = 5.0
+#: Per-agent forecast-conflict features (``forecast_conflict=True``): over the samples, the weighted
+#: mean of the closest approach in metres, its time over the conflict horizon and the miss vector
+#: there (2); the nearest sample's closest approach; and the weighted share of samples that pass
+#: within `CONFLICT_RADIUS_M`.
+CONFLICT_DIM = 6
+CONFLICT_RADIUS_M = 1.0
 REQUIRED_KEYS = ("robot", "agents", "agents_mask")
 FORECAST_KEYS = ("forecast", "forecast_weights")
 OBSTACLE_KEY = "obstacles"
@@ -113,6 +121,9 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         distance_scale: float = 10.0,
         joint: bool = False,
         horizon_s: float = 5.0,
+        forecast_conflict: bool = False,
+        forecast_dt: float = 1.0,
+        conflict_horizon_s: float = 8.0,
     ):
         super().__init__(observation_space, features_dim)
         shapes = infer_crowd_shapes(observation_space, n_agents)
@@ -124,12 +135,20 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         self.distance_scale = float(distance_scale)
         self.joint = bool(joint)
         self.horizon_s = float(horizon_s)
+        self.forecast_conflict = bool(forecast_conflict) and self.has_forecast
+        if self.forecast_conflict and not (forecast_dt > 0 and conflict_horizon_s >= forecast_dt):
+            raise ValueError(
+                f"forecast_conflict needs forecast_dt > 0 and conflict_horizon_s >= forecast_dt, got "
+                f"{forecast_dt} and {conflict_horizon_s}"
+            )
+        self.forecast_dt = float(forecast_dt)
+        self.conflict_horizon_s = float(conflict_horizon_s)
         self.robot_net = _mlp([ROBOT_DIM, robot_dim, robot_dim])
         agent_in = self.agent_width + (JOINT_DIM if self.joint else 0)
         if self.has_forecast:
             # each sample as (offset from robot, displacement from the agent's current position)
             self.forecast_net = _mlp([self.horizon * 4, forecast_dim, forecast_dim])
-            agent_in += forecast_dim
+            agent_in += forecast_dim + (CONFLICT_DIM if self.forecast_conflict else 0)
         self.agent_net = _mlp([agent_in, agent_dim, agent_dim])
         self.rays = shapes["rays"]
         head_in = robot_dim + 2 * agent_dim + 1
@@ -177,6 +196,32 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             dim=-1,
         )
 
+    def _conflict(self, robot: th.Tensor, forecast: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """(B, N, CONFLICT_DIM): where each agent's forecast samples pass a robot holding its velocity.
+
+        ``forecast`` (B, N, S, H, 2) in metres from the robot, step k at k x ``forecast_dt`` s;
+        only the steps within ``conflict_horizon_s`` count. The closest approach along a curved
+        forecast is what a constant-velocity closest approach (the joint features) cannot tell:
+        a pedestrian turning into the robot's way, or out of it. Compressed to a few numbers of
+        order 1 per agent, it need not be learned from the raw S x H x 2 samples.
+        """
+        steps = min(forecast.shape[3], int(self.conflict_horizon_s / self.forecast_dt + 1e-9))
+        times = th.arange(1, steps + 1, dtype=forecast.dtype, device=forecast.device) * self.forecast_dt
+        ahead = robot[:, None, None, None, 3:5] * times[None, None, None, :, None]  # the robot then
+        rel = forecast[:, :, :, :steps] - ahead  # (B, N, S, K, 2)
+        dist = rel.norm(dim=-1)
+        closest, k = dist.min(dim=-1)  # (B, N, S)
+        miss = rel.gather(3, k[..., None, None].expand(-1, -1, -1, 1, 2)).squeeze(3)
+        t_closest = times[k] / self.conflict_horizon_s
+        near = closest.clamp(max=NEAR_RANGE_M)
+        hit = (closest < CONFLICT_RADIUS_M).to(rel)
+        side = miss.clamp(-NEAR_RANGE_M, NEAR_RANGE_M).unbind(-1)
+        per_sample = th.stack([near, t_closest, *side, hit], dim=-1)  # (B, N, S, 5)
+        w = weights / weights.sum(dim=-1, keepdim=True).clamp(min=1e-6)
+        mean = (per_sample * w[..., None]).sum(dim=2)  # (B, N, 5) over the samples, by their weights
+        # order: mean closest, mean time, mean miss (2), nearest sample's closest, share within radius
+        return th.cat([mean[..., :4], near.min(dim=-1).values[..., None], mean[..., 4:]], dim=-1)
+
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Features (B, features_dim) of a batch of flat observations."""
         n, scale = self.n_agents, self.distance_scale
@@ -200,6 +245,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             weights = th.where(mask[..., None], weights, th.zeros_like(weights))
             summary = (self.forecast_net(traj) * weights[..., None]).sum(dim=2)
             parts.append(summary)
+            if self.forecast_conflict:
+                parts.append(self._conflict(robot, fc * scale, weights))
         if self.joint:
             parts.append(self._joint(robot, agents, offsets))
         per_agent = th.cat(parts, dim=-1)

@@ -69,11 +69,13 @@ from agents.callbacks import (
 from agents.envs import ENV_NAME, build_vec_env, default_eval_scenes, generate_eval_episodes, make_env_config
 from agents.features import CrowdFeaturesExtractor
 from agents.train_config import ALGOS, TrainConfig
+from dilong_env.config import DEFAULT_CONFIG
 from dilong_env.episodes import Episode, read_manifest, write_manifest
 from predictors.atomic import atomic_path, atomic_write_json
 from predictors.data import catalog
 from predictors.data.root import DataRoot
 from predictors.integrity import verify_sidecar, write_sidecar
+from predictors.protocol import SETTINGS
 
 log = logging.getLogger(__name__)
 
@@ -164,6 +166,8 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "forecast_dim": config.forecast_dim,
             "obstacle_dim": config.obstacle_dim,
             "joint": config.joint_features,
+            "forecast_conflict": config.forecast_conflict,
+            "forecast_dt": SETTINGS[_forecast_setting(config)].dt,
         },
         "net_arch": list(config.net_arch),
         "log_std_init": config.log_std_init,
@@ -196,6 +200,11 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
         learning_starts=config.learning_starts,
         **common,
     )
+
+
+def _forecast_setting(config: TrainConfig) -> str:
+    """The forecast setting ("long" / "short") of a run's env: its env_config's, else the default."""
+    return config.env_config.get("forecast", {}).get("setting", DEFAULT_CONFIG["forecast"]["setting"])
 
 
 def _eval_setup(

@@ -68,6 +68,9 @@ class TrainConfig:
     # each agent encoded beside the robot's state, with relative velocity and closest approach
     # (agents.features: the encoder cannot tell a collision course without the robot's velocity)
     joint_features: bool = True
+    # each agent's forecast samples also compressed to where they pass a robot that keeps its
+    # velocity (agents.features CONFLICT_DIM: closest approach, its time and side, the share within 1 m)
+    forecast_conflict: bool = False
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
     # PPO: one features extractor for the policy and the value function (SB3's default), or one
     # each, so the value loss (collisions are hard to predict) does not reshape the policy's features

@@ -83,11 +83,12 @@ def test_extractor_shape_and_permutation_invariance(n: int, s: int, h: int, kind
     assert th.allclose(ext(permuted), out, atol=1e-5)
 
 
-def test_extractor_ignores_padding_and_handles_no_agents() -> None:
+@pytest.mark.parametrize("conflict", [False, True])
+def test_extractor_ignores_padding_and_handles_no_agents(conflict: bool) -> None:
     th.manual_seed(0)
     n = 6
     space = _space(n, 4, 9)
-    ext = CrowdFeaturesExtractor(space, features_dim=16)
+    ext = CrowdFeaturesExtractor(space, features_dim=16, forecast_conflict=conflict)
     obs = _batch(space, [3, 0])
     out = ext(obs)
     assert th.isfinite(out).all()
@@ -105,6 +106,29 @@ def test_extractor_ignores_padding_and_handles_no_agents() -> None:
     # gradients stay finite through padded non-finite rows
     ext(inf).sum().backward()
     assert all(th.isfinite(p.grad).all() for p in ext.parameters() if p.grad is not None)
+
+
+def test_forecast_conflict_features_say_where_a_forecast_crosses_the_robots_way() -> None:
+    # the robot drives +x at 1.5 m/s; a standing pedestrian 6 m ahead, 2 m to the side is forecast
+    # (sample 0, weight 0.75) to walk across the robot's way, reaching (6, 0) at t = 4 s, where the
+    # robot will be; sample 1 (weight 0.25) has it stay put, passing 2 m to the side
+    space = _space(1, 2, 8)
+    ext = CrowdFeaturesExtractor(space, features_dim=8, forecast_conflict=True, forecast_dt=1.0)
+    t = th.arange(1, 9, dtype=th.float32)
+    crossing = th.stack([th.full_like(t, 6.0), 2.0 - 0.5 * t], dim=-1)
+    staying = th.tensor([6.0, 2.0]).expand(8, 2)
+    forecast = th.stack([crossing, staying])[None, None]  # (B, N, S, H, 2), metres from the robot
+    robot = th.tensor([[1.0, 0.0, 1.0, 1.5, 0.0, 1.0, 0.0]])
+    got = ext._conflict(robot, forecast, th.tensor([[[0.75, 0.25]]]))[0, 0]
+    # sample 1 is nearest when the robot is abeam at t = 4 s: 2 m off, miss vector (0, 2)
+    want = [0.75 * 0 + 0.25 * 2.0, 4 / 8, 0.0, 0.25 * 2.0, 0.0, 0.75]
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-6)
+    # the robot standing still: the crossing passes it at 6 m, beyond the near range of 5 m
+    still = robot.clone()
+    still[0, 3] = 0.0
+    assert ext._conflict(still, forecast, th.tensor([[[0.75, 0.25]]]))[0, 0, 4] == 5.0
+    with pytest.raises(ValueError, match="forecast_dt > 0"):
+        CrowdFeaturesExtractor(space, forecast_conflict=True, forecast_dt=0.0)
 
 
 def test_extractor_sees_the_range_scan() -> None:
