@@ -67,6 +67,36 @@ def generate_eval_episodes(env_config: dict[str, Any], n: int, seed: int) -> lis
     return episodes
 
 
+def check_training_scenes(env_config: dict[str, Any]) -> None:
+    """Refuse training scenes where the replace protocol has no episode to sample, naming them.
+
+    The env finds that out only when it first samples such a scene, which in a run over many
+    scenes is at some random reset hours in; checked here it costs a scene load each at the start.
+    """
+    from dilong_env.env import DiLongCrowdEnv
+
+    if env_config["episode"]["protocol"] != "replace":
+        return
+    cfg = merge_config(env_config, {"predictor": "none", "observation": {"type": "kinematics"}})
+    env = DiLongCrowdEnv(config=cfg)
+    empty = []
+    try:
+        for scene in env.scene_ids:
+            try:
+                env.replace_episodes(scene)
+            except ValueError:
+                empty.append(scene)
+    finally:
+        env.close()
+    if empty:
+        raise ValueError(
+            f"training scenes {empty} have no pedestrian track of at least "
+            f"{env_config['episode']['min_track_duration']:g} s and "
+            f"{env_config['episode']['min_displacement']:g} m for the robot to replace; leave them "
+            "out of --scenes, or train with episode.protocol 'random'"
+        )
+
+
 # --------------------------------------------------------------------------- env wrappers
 class ManifestEpisodes(gym.Wrapper):
     """Replays a fixed list of episodes in order on each reset, cycling; an explicit episode option wins."""

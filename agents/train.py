@@ -66,7 +66,14 @@ from agents.callbacks import (
     TqdmCallback,
     read_episode_log,
 )
-from agents.envs import ENV_NAME, build_vec_env, default_eval_scenes, generate_eval_episodes, make_env_config
+from agents.envs import (
+    ENV_NAME,
+    build_vec_env,
+    check_training_scenes,
+    default_eval_scenes,
+    generate_eval_episodes,
+    make_env_config,
+)
 from agents.features import CrowdFeaturesExtractor
 from agents.train_config import ALGOS, TrainConfig
 from dilong_env.config import DEFAULT_CONFIG
@@ -286,6 +293,8 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
             else (config.curriculum_start_seconds, config.curriculum_steps, done)
         )
         train_episodes = read_manifest(config.train_episodes) if config.train_episodes else None
+        if train_episodes is None:
+            check_training_scenes(env_config)
         env = build_vec_env(
             env_config, config.n_envs, config.start_method, config.workers, train_episodes,
             curriculum=curriculum, **residual,

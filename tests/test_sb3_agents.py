@@ -11,7 +11,14 @@ import torch as th
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from agents.envs import ENV_NAME, ManifestEpisodes, build_vec_env, generate_eval_episodes, make_env_config
+from agents.envs import (
+    ENV_NAME,
+    ManifestEpisodes,
+    build_vec_env,
+    check_training_scenes,
+    generate_eval_episodes,
+    make_env_config,
+)
 from agents.features import CrowdFeaturesExtractor, infer_crowd_shapes
 from agents.policies import resolve_policy
 from agents.sb3_policy import SB3Policy, load_policy
@@ -192,6 +199,18 @@ def test_train_config_validation_and_split() -> None:
     assert cfg["predictor"] == "none" and cfg["observation"]["type"] == "kinematics"
     data = json.loads(json.dumps(TrainConfig(algo="sac").to_dict()))
     assert TrainConfig.from_dict(data) == TrainConfig(algo="sac")
+
+
+def test_training_scenes_without_an_episode_are_refused_at_the_start(data_root) -> None:
+    # SDD hyang/video14, a TrajNet training video, has no pedestrian track the robot may replace:
+    # a run over all training videos would otherwise fail at whichever reset first drew it
+    scenes = ["sdd:hyang/video14", "sdd:nexus/video3"]
+    config = make_env_config(TrainConfig(forecast="none", data_root=str(data_root)), scenes)
+    with pytest.raises(ValueError, match=r"training scenes \['sdd:hyang/video14'\] have no pedestrian track"):
+        check_training_scenes(config)
+    check_training_scenes(make_env_config(TrainConfig(forecast="none", data_root=str(data_root)), scenes[1:]))
+    random = merge_config(config, {"episode": {"protocol": "random"}})
+    check_training_scenes(random)  # random start/goal pairs need no track
 
 
 def test_eval_scenes_must_be_held_apart(tmp_path) -> None:
