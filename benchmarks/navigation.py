@@ -44,6 +44,7 @@ import numpy as np
 
 from benchmarks.grid import Job, Resources, add_backend_arguments, fingerprint, run_grid, runner_from_args
 from benchmarks.machine import describe_machine, machine_info, save_figure, write_results
+from predictors.atomic import atomic_write_json
 from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
@@ -596,6 +597,29 @@ def train_rows(args: argparse.Namespace, runner: Any, data_root: str | None) -> 
     ]
 
 
+def plot_training_curves(rows: Sequence[Row], path: Path, train_steps: int) -> tuple[Path | None, list[str]]:
+    """The learning curves of the ``--train`` rows' runs, one line per forecast with a band over its
+    seeds (`benchmarks.learning_curves`): the PNG (a JSON of the curves beside it; None when no run
+    finished an episode) and notes on the runs left out."""
+    from benchmarks import learning_curves
+
+    bin_steps = max(1, train_steps // 20)
+    groups: dict[str, list[dict[str, Any]]] = {}
+    notes = []
+    for row in rows:
+        try:
+            curve = learning_curves.load_curve(Path(row.path).parent, bin_steps)
+        except ValueError as exc:  # a budget too small to finish an episode
+            notes.append(f"no learning curve of {row.label}: {exc}")
+            continue
+        groups.setdefault(f"PPO {row.forecast}", []).append(curve)
+    if not groups:
+        return None, notes
+    atomic_write_json(path.with_suffix(".json"), {"bin_steps": bin_steps, "groups": groups})
+    title = f"PPO from scratch, {train_steps:,} env steps: training episodes and held-apart evaluations"
+    return learning_curves.plot(groups, path, title), notes
+
+
 def _rescore_file(path: Path, out: Path, seed: int) -> int:
     from predictors.integrity import verify_json
 
@@ -697,11 +721,13 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(trained_row(label, path))
         except (FileNotFoundError, ValueError) as exc:
             parser.error(str(exc))
+    trained: list[Row] = []
     if args.train:
         try:
-            rows += train_rows(args, runner, data_root)
+            trained = train_rows(args, runner, data_root)
         except ValueError as exc:
             parser.error(str(exc))
+        rows += trained
     budgets = {(r.algo, r.total_steps) for r in rows if r.path is not None}
     if len({a for a, _ in budgets}) < len(budgets):
         notes.append(f"trained policies of one algorithm have different training budgets: {sorted(budgets)}")
@@ -721,12 +747,18 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     plot_rates(result["records"], args.out / rates)
     plot_deltas(result["deltas"], args.out / deltas)
+    plots = [rates, deltas]
+    if trained:
+        figure = args.out / f"{NAME}_learning_curves.png"
+        curves, left_out = plot_training_curves(trained, figure, args.train_steps)
+        plots += [curves.name] if curves is not None else []
+        notes += left_out
     payload = {
         "benchmark": NAME,
         "quick": bool(args.quick),
         "machine": machine_info(),
         "data": result["data"],
-        "plots": [rates, deltas],
+        "plots": plots,
         "rows": [r.to_dict() for r in rows],
         "records": result["records"],
         "deltas": result["deltas"],
@@ -736,7 +768,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     path = write_results(args.out, NAME, payload, markdown(payload))
     print(f"navigation: {len(result['records'])} rows in {payload['seconds']} s; wrote {path}, "
-          f"{NAME}.md, {rates} and {deltas}")  # fmt: skip
+          f"{NAME}.md, {', '.join(plots)}")  # fmt: skip
     return 1 if result["failed"] else 0
 
 

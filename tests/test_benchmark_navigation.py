@@ -157,12 +157,17 @@ def test_trainings_run_as_grid_jobs_then_as_rows(tmp_path: Path) -> None:
             "obstacle_dim": 8, "net_arch": [16],
             "env_config": {"forecast": {"cache": False}, "episode": {"max_time": 30.0}}}  # fmt: skip
     argv = ["--quick", "--quiet", "--out", str(tmp_path), "--rows", "goal", "--max-episodes", "2", "--train",
-            "none", "cv", "--train-steps", "64", "--train-overrides", json.dumps(tiny)]  # fmt: skip
+            "none", "cv", "--train-steps", "640", "--train-overrides", json.dumps(tiny)]  # fmt: skip
     assert navigation.main(argv) == 0
     doc = json.loads((tmp_path / "navigation.json").read_text())
     labels = {r["label"] for r in doc["records"]}
     assert {"PPO none seed 0", "PPO cv seed 0"} <= labels
     assert any(d["comparison"] == "PPO cv seed 0 (cv) - PPO none seed 0 (none)" for d in doc["deltas"])
+    # the trainings' learning curves, one group per forecast, drawn beside the rates
+    assert "navigation_learning_curves.png" in doc["plots"]
+    assert (tmp_path / "navigation_learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    curves = json.loads((tmp_path / "navigation_learning_curves.json").read_text())
+    assert sorted(curves["groups"]) == ["PPO cv", "PPO none"] and curves["bin_steps"] == 32
     jobs = sorted(p.name for p in (tmp_path / "runs" / "navigation" / "train" / "jobs").glob("*.json"))
     assert len(jobs) == 2  # one record per training: a rerun trains nothing
     assert navigation.main(argv) == 0
