@@ -137,12 +137,14 @@ def _existing(path: Path) -> Path | None:
 def _previous_run(out: Path, config: TrainConfig, resume: bool) -> Checkpoint | None:
     """The checkpoint ``config`` goes on from (None: start afresh), or why it may not train into ``out``."""
     saved_file = out / "train_config.json"
-    if not saved_file.is_file():
-        return None
+    previous = latest_checkpoint(out)
+    if not saved_file.is_file() or previous is None:
+        return None  # nothing to go on from (a run that failed or was killed before its first checkpoint)
     if not resume:
         raise ValueError(
-            f"{out} already holds a training run ({saved_file.name}); pass --resume (resume=True) to "
-            "continue it, or a larger --steps with --resume to train it further, or choose another --out"
+            f"{out} already holds a training run (a model after {previous.steps:,} env steps); pass "
+            "--resume (resume=True) to continue it, or a larger --steps with --resume to train it "
+            "further, or choose another --out"
         )
     saved = TrainConfig.from_dict(json.loads(saved_file.read_text())["config"]).to_dict()
     new = config.to_dict()
@@ -153,8 +155,7 @@ def _previous_run(out: Path, config: TrainConfig, resume: bool) -> Checkpoint | 
             f"--resume: the run in {out} was trained with {diffs}; a resumed run keeps its settings "
             f"and may change only {list(RESUMABLE_FIELDS)}"
         )
-    previous = latest_checkpoint(out)
-    if previous is not None and previous.steps > config.total_steps:
+    if previous.steps > config.total_steps:
         raise ValueError(
             f"--resume: the run in {out} has already taken {previous.steps:,} env steps, more than "
             f"total_steps={config.total_steps:,}; ask for at least that many"
@@ -260,6 +261,8 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
     episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root)
     env_config = make_env_config(config, train_scenes)
     eval_env_config = make_env_config(config, eval_scenes)
+    if config.train_episodes is None:
+        check_training_scenes(env_config)  # before the folder holds anything of the run
     manifest = write_manifest(out / "eval_episodes.json", episodes, meta=meta)
     atomic_write_json(
         out / "train_config.json",
@@ -293,8 +296,6 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
             else (config.curriculum_start_seconds, config.curriculum_steps, done)
         )
         train_episodes = read_manifest(config.train_episodes) if config.train_episodes else None
-        if train_episodes is None:
-            check_training_scenes(env_config)
         env = build_vec_env(
             env_config, config.n_envs, config.start_method, config.workers, train_episodes,
             curriculum=curriculum, **residual,

@@ -49,10 +49,14 @@ def _stats(run: Path) -> dict:
 
 def _kill_after_checkpoint(run: Path, steps: int) -> None:
     """What a kill leaves: no final model or stats, and no checkpoint after ``steps``."""
-    for name in ("model.zip", "vecnormalize.pkl"):
-        (run / name).unlink()
-        (run / f"{name}.sha256").unlink()
-    (run / "train_stats.json").unlink()
+    for name in (
+        "model.zip",
+        "model.zip.sha256",
+        "vecnormalize.pkl",
+        "vecnormalize.pkl.sha256",
+        "train_stats.json",
+    ):
+        (run / name).unlink(missing_ok=True)
     for path in (run / "checkpoints").iterdir():
         if int(path.name.split("_")[-2]) > steps:
             path.unlink()
@@ -113,6 +117,11 @@ def test_what_may_not_resume_is_refused_by_name(tmp_path: Path) -> None:
     _kill_after_checkpoint(run, ROLLOUT)
     with pytest.raises(ChecksumError, match=checkpoint.name):
         train(_config(tmp_path, 2 * ROLLOUT), progress=False, resume=True)
+    # a run that failed before its first checkpoint left nothing to go on from: trained afresh
+    _kill_after_checkpoint(run, 0)
+    assert latest_checkpoint(run) is None
+    train(_config(tmp_path, ROLLOUT, seed=2), progress=False)
+    assert _stats(run)["resumed_from"] is None
 
 
 def test_the_cli_resumes_with_the_runs_own_settings(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
