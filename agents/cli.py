@@ -220,7 +220,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "sdd-test-random, sdd-test-random-240)",
     )
     p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
-    p.add_argument("--seed", type=int, default=None, help="default 0")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--env-config", default=None, help="env config overrides as JSON")
     p.add_argument("--json", type=Path, default=None, help="aggregate JSON (the JSONL goes beside it)")
     add_data_root(p)

@@ -77,3 +77,17 @@ def test_agent_train_overrides_are_checked(tmp_path: Path, capsys) -> None:
     residual = ["--residual", "goal", "--residual-scale", "0"]
     assert main(["agent", "train", "--out", out, *residual, "--quiet"]) == 2
     assert "residual_scale must be positive, got 0.0" in capsys.readouterr().err
+
+
+def test_agent_eval_runs_a_manifest_with_its_defaults(tmp_path: Path, capsys) -> None:
+    from agents.evaluation import resolve_manifest
+    from dilong_env.episodes import read_manifest, write_manifest
+
+    manifest = write_manifest(tmp_path / "two.json", read_manifest(resolve_manifest("plaza-5"))[:2])
+    out = tmp_path / "goal.json"
+    argv = ["agent", "eval", "--policy", "goal", "--episodes", str(manifest), "--json", str(out), "--quiet"]
+    assert main(argv) == 0  # every optional flag at its default (a None seed once broke this)
+    assert "success_rate" in capsys.readouterr().out
+    summary = json.loads(out.read_text())
+    assert summary["n_episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
+    assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 2
