@@ -97,7 +97,10 @@ def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -
 
     from benchmarks.machine import save_figure
 
-    panels = (("success", "success rate"), ("collision_pedestrian", "pedestrian collisions"),
+    # bikers, skaters and carts (SDD's other agents) make half of SDD's collisions: drawn dashed
+    # beside the pedestrians, whom the plaza alone has
+    panels = (("success", "success rate"),
+              ("collision_pedestrian", "collisions: pedestrians, other agents --"),
               ("collision_obstacle", "obstacle and wall collisions"))  # fmt: skip
     evaluated = any(c["eval_steps"] for curves in groups.values() for c in curves)
     n_panels = len(panels) + evaluated
@@ -111,6 +114,8 @@ def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -
                     label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})")  # fmt: skip
             if len(curves) > 1:
                 ax.fill_between(x, b["low"], b["high"], color=colours[label], alpha=0.2)
+            if measure == "collision_pedestrian" and any(any(c["collision_agent"]) for c in curves):
+                ax.plot(x, band(curves, "collision_agent")["mean"], color=colours[label], ls="--")
         ax.set_title(f"training episodes: {name}", fontsize=10)
     if evaluated:
         ax = axes[-1]
