@@ -131,7 +131,9 @@ def cmd_agent_eval(args: argparse.Namespace) -> int:
         "episodes": str(args.episodes),
         "mode": args.mode,
     }
-    out = args.json or Path(args.episodes).with_suffix(f".{Path(args.policy).stem}-{args.forecast}.json")
+    # by default under ./runs/eval, not beside the manifest: a shipped one lives in the package
+    name = f"{Path(args.episodes).stem}.{Path(args.policy).stem}-{args.forecast}.json"
+    out = args.json or Path("runs") / "eval" / name
     write_episode_results(records, agg, out.with_suffix(".jsonl"), out)
     rows = []
     keys = ["success_rate", "collision_rate", "timeout_rate", "time_to_goal", "path_length"]
@@ -222,7 +224,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=["replay", "reactive"], default="replay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--env-config", default=None, help="env config overrides as JSON")
-    p.add_argument("--json", type=Path, default=None, help="aggregate JSON (the JSONL goes beside it)")
+    p.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        help="aggregate JSON, the JSONL beside it (default: runs/eval/<manifest>.<policy>-<forecast>.json)",
+    )
     add_data_root(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_agent_eval)

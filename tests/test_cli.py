@@ -79,7 +79,7 @@ def test_agent_train_overrides_are_checked(tmp_path: Path, capsys) -> None:
     assert "residual_scale must be positive, got 0.0" in capsys.readouterr().err
 
 
-def test_agent_eval_runs_a_manifest_with_its_defaults(tmp_path: Path, capsys) -> None:
+def test_agent_eval_runs_a_manifest_with_its_defaults(tmp_path: Path, capsys, monkeypatch) -> None:
     from agents.evaluation import resolve_manifest
     from dilong_env.episodes import read_manifest, write_manifest
 
@@ -91,3 +91,8 @@ def test_agent_eval_runs_a_manifest_with_its_defaults(tmp_path: Path, capsys) ->
     summary = json.loads(out.read_text())
     assert summary["n_episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
     assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 2
+    # without --json the results go under ./runs/eval, never beside a (shipped, packaged) manifest
+    monkeypatch.chdir(tmp_path)
+    assert main([*argv[:-3], "--quiet"]) == 0
+    assert (tmp_path / "runs" / "eval" / "two.goal-cv.json").is_file()
+    assert sorted(p.name for p in manifest.parent.glob("two.*")) == ["two.json"]
