@@ -137,22 +137,13 @@ class EpisodeLogCallback(BaseCallback):
 
 
 def read_episode_log(path: str | Path, until: int) -> list[dict]:
-    """The rows of an episode log (``logs/episodes.csv``) up to ``until`` env steps, as
-    `EpisodeLogCallback` holds them (a resumed run drops the episodes after its checkpoint)."""
+    """The rows of an episode log (``logs/episodes.csv``) up to ``until`` env steps, as read (a
+    resumed run drops the episodes after its checkpoint; `EpisodeLogCallback` writes them back
+    unchanged)."""
     import csv
 
-    types = {"timesteps": int, "env": int, "length": int, "return": float, "mean_speed": float,
-             "mean_abs_action": float, "action_saturation": float}  # fmt: skip
-    flags = ("success", "collision", "timeout")
-    rows = []
     with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            out: dict = {k: types[k](v) if k in types else v for k, v in row.items()}
-            out.update({k: row[k] == "True" for k in flags})
-            out["time_s"] = float(row["time_s"]) if row["time_s"] else None
-            if out["timesteps"] <= until:
-                rows.append(out)
-    return rows
+        return [row for row in csv.DictReader(f) if int(row["timesteps"]) <= until]
 
 
 class RunCheckpointCallback(BaseCallback):

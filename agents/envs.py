@@ -54,13 +54,19 @@ def make_env_config(config: TrainConfig, scenes: list[str]) -> dict[str, Any]:
     return env_config
 
 
-def generate_eval_episodes(env_config: dict[str, Any], n: int, seed: int) -> list[Episode]:
-    """``n`` episodes drawn with ``seed`` from the env config's scenes and episode protocol."""
+def _episode_env(env_config: dict[str, Any]) -> gym.Env:
+    """The env of ``env_config`` without forecasts, to sample or check episodes with: the predictor
+    does not affect where episodes start, so no forecasts are built."""
     from dilong_env.env import DiLongCrowdEnv
 
-    # the predictor does not affect where episodes start, so skip building forecasts
-    cfg = merge_config(env_config, {"predictor": "none", "observation": {"type": "kinematics"}})
-    env = DiLongCrowdEnv(config=cfg)
+    return DiLongCrowdEnv(
+        config=merge_config(env_config, {"predictor": "none", "observation": {"type": "kinematics"}})
+    )
+
+
+def generate_eval_episodes(env_config: dict[str, Any], n: int, seed: int) -> list[Episode]:
+    """``n`` episodes drawn with ``seed`` from the env config's scenes and episode protocol."""
+    env = _episode_env(env_config)
     rng = np.random.default_rng(seed)
     episodes = [dataclasses.replace(env.sample_episode(rng), seed=seed) for _ in range(n)]
     env.close()
@@ -73,12 +79,9 @@ def check_training_scenes(env_config: dict[str, Any]) -> None:
     The env finds that out only when it first samples such a scene, which in a run over many
     scenes is at some random reset hours in; checked here it costs a scene load each at the start.
     """
-    from dilong_env.env import DiLongCrowdEnv
-
     if env_config["episode"]["protocol"] != "replace":
         return
-    cfg = merge_config(env_config, {"predictor": "none", "observation": {"type": "kinematics"}})
-    env = DiLongCrowdEnv(config=cfg)
+    env = _episode_env(env_config)
     empty = []
     try:
         for scene in env.scene_ids:

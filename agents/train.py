@@ -313,8 +313,8 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
         model.set_logger(configure(str(out / "logs"), formats))
         cloning = _clone(config, env_config, model, progress) if config.bc_teacher and not previous else None
         bar = progress and not rich_bar
-        callbacks, evaluator = _callbacks(config, out, previous, eval_env, len(episodes), bar)
         before = (previous.learn_seconds, previous.eval_seconds) if previous is not None else (0.0, 0.0)
+        callbacks, evaluator = _callbacks(config, out, done, before, eval_env, len(episodes), bar)
         start = time.perf_counter()
         model.learn(
             config.total_steps - done,
@@ -391,14 +391,15 @@ def _restored(config: TrainConfig, previous: Checkpoint, env: VecEnv) -> tuple[V
 def _callbacks(
     config: TrainConfig,
     out: Path,
-    previous: Checkpoint | None,
+    done: int,
+    seconds_before: tuple[float, float],
     eval_env: VecEnv,
     n_eval_episodes: int,
     tqdm_bar: bool,
 ) -> tuple[list[BaseCallback], ManifestEvalCallback | None]:
     """A run's callbacks (episode log, thread split, evaluation, checkpoints, progress bar) and its
-    evaluator; a resumed run's log and evaluations continue from ``previous``."""
-    done = previous.steps if previous is not None else 0
+    evaluator; a run resumed after ``done`` env steps continues its log, evaluations and the
+    (learn(), evaluation) ``seconds_before`` spent."""
     episode_file = out / "logs" / "episodes.csv"
     rows = read_episode_log(episode_file, done) if done and episode_file.is_file() else None
     episode_log = EpisodeLogCallback(str(episode_file), rows=rows)
@@ -425,7 +426,7 @@ def _callbacks(
             RunCheckpointCallback(
                 max(1, config.checkpoint_freq // config.n_envs),
                 out / "checkpoints",
-                seconds_before=(previous.learn_seconds, previous.eval_seconds) if previous else (0.0, 0.0),
+                seconds_before=seconds_before,
                 episode_log=episode_log,
                 evaluator=evaluator,
             )
