@@ -122,6 +122,26 @@ def cmd_predict_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_predict_calibrate(args: argparse.Namespace) -> int:
+    from predictors.dilong.calibration import calibrate_temperature
+
+    record = calibrate_temperature(
+        args.checkpoint,
+        args.out,
+        temperatures=tuple(args.temperatures),
+        seeds=args.seeds,
+        data_root=DataRoot.resolve(args.data_root),
+        progress=not args.quiet,
+    )
+    rows = [[t, f"{fde:.3f}", "<- chosen" if float(t) == record["temperature"] else ""]
+            for t, fde in record["val_fde_m"].items()]  # fmt: skip
+    print(f"validation: {record['windows']} windows of {', '.join(record['scenes'])}, best of "
+          f"{record['samples']}, {record['seeds']} sampling seeds")  # fmt: skip
+    print(format_table(["temperature", "val FDE (m)", ""], rows))
+    print(f"wrote {args.out} (temperature {record['temperature_before']:g} -> {record['temperature']:g})")
+    return 0
+
+
 def format_eval_result(result: dict) -> str:
     """The table `dilong predict eval` prints: metrics with mean +- std over seeds."""
 
@@ -245,3 +265,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-max-windows", type=int, default=512, help="validation subset size (default 512)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predict_train)
+    p = predict.add_parser(
+        "calibrate", help="choose a Di-Long checkpoint's sampling temperature on its validation windows"
+    )
+    p.add_argument("--checkpoint", required=True, help="a checkpoint written by `dilong predict train`")
+    p.add_argument("--out", required=True, type=Path, help="where the calibrated copy is written")
+    p.add_argument("--temperatures", type=float, nargs="+", default=[0.5, 0.7, 1.0, 1.3, 1.8])
+    p.add_argument("--seeds", type=int, default=3, help="sampling seeds per temperature (default 3)")
+    add_data_root(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_predict_calibrate)

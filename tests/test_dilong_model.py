@@ -194,12 +194,15 @@ def test_sample_waypoints_conditioned_on_goals() -> None:
 
 
 # ------------------------------------------------------------------ temporal module
-@pytest.mark.parametrize("chunk", [1, 3, 4])  # 4 does not divide the 6 steps: the last chunk is cut
-def test_temporal_module_cache_decoding_matches_teacher_forcing(chunk: int) -> None:
+@pytest.mark.parametrize(
+    ("chunk", "goal_coords"), [(1, False), (3, False), (4, False), (1, True), (3, True), (4, True)]
+)  # 4 does not divide the 6 steps: the last chunk is cut
+def test_temporal_module_cache_decoding_matches_teacher_forcing(chunk: int, goal_coords: bool) -> None:
     torch.manual_seed(0)
     tm = TemporalModule(
-        3, 6, 32, 2, 6, 3, d_model=16, n_layers=2, n_heads=4, kv_heads=2, patch_size=8, chunk=chunk
-    ).eval()
+        3, 6, 32, 2, 6, 3, d_model=16, n_layers=2, n_heads=4, kv_heads=2, patch_size=8, chunk=chunk,
+        goal_coords=goal_coords,
+    ).eval()  # fmt: skip
     torch.nn.init.normal_(tm.head.weight, std=0.3)
     z_hat = torch.rand(6, 2, 32, 32)
     sem = torch.rand(2, 6, 32, 32)
@@ -207,13 +210,33 @@ def test_temporal_module_cache_decoding_matches_teacher_forcing(chunk: int) -> N
     mask = torch.rand(2, 4, 3) > 0.5
     mask[1] = False
     obs = torch.randn(6, 3, 2) * 0.1
+    targets = torch.randn(6, 2, 2) if goal_coords else None
     with torch.no_grad():
-        mem = tm.memory(z_hat, sem, nb, mask)
+        mem = tm.memory(z_hat, sem, nb, mask, targets)
         out = tm.generate(obs, mem)
         again = tm(obs, out, mem)  # teacher-forced on its own outputs reproduces them
     assert out.shape == (6, 6, 2)
     assert torch.isfinite(out).all()
     torch.testing.assert_close(again, out, atol=1e-5, rtol=1e-5)
+
+
+def test_goal_coordinates_reach_the_decoder_and_are_required() -> None:
+    """With goal_coords the decoded future depends on the given goal coordinates, not only z_hat."""
+    torch.manual_seed(0)
+    tm = TemporalModule(
+        3, 6, 32, 2, 0, 0, d_model=16, n_layers=1, n_heads=2, chunk=3, goal_coords=True
+    ).eval()
+    torch.nn.init.normal_(tm.head.weight, std=0.3)
+    z_hat, obs = torch.rand(2, 2, 32, 32), torch.randn(2, 3, 2) * 0.1
+    near, far = torch.zeros(2, 2, 2), torch.full((2, 2, 2), 0.8)
+    with torch.no_grad():
+        a = tm.generate(obs, tm.memory(z_hat, targets=near))
+        b = tm.generate(obs, tm.memory(z_hat, targets=far))
+    assert (a - b).abs().amax() > 1e-3
+    with pytest.raises(ValueError, match=r"embeds goal coordinates: targets must be \(2, 2, 2\), got None"):
+        tm.memory(z_hat)
+    plain = TemporalModule(3, 6, 32, 2, 0, 0, d_model=16, n_layers=1, n_heads=2, chunk=3).eval()
+    assert plain.memory(z_hat, targets=near).targets is None  # ignored by a module without them
 
 
 def test_chunked_tokens_see_only_earlier_chunks() -> None:

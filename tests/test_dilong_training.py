@@ -120,7 +120,12 @@ def test_trains_on_scene_windows_with_another_horizon(tmp_path: Path, cache_dir:
 @pytest.mark.parametrize(
     ("dataset", "window", "match"),
     [
-        ("sdd", {"pred_len": 60}, "window overrides need dataset sdd-raw"),
+        (
+            "sdd",
+            {"pred_len": 60},
+            "windows have 30 future steps: window pred_len may cut them to 1..30, got 60",
+        ),
+        ("sdd", {"stride": 5}, "only a shorter pred_len"),
         ("synthetic", {"horizon": 60}, r"unknown window options \['horizon'\]"),
         ("eth", {}, "unknown training dataset 'eth'"),
     ],
@@ -128,3 +133,65 @@ def test_trains_on_scene_windows_with_another_horizon(tmp_path: Path, cache_dir:
 def test_bad_dataset_or_window_options_are_named(dataset: str, window: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         resolve_config(DiLongTrainConfig(dataset=dataset, window=window))
+
+
+def test_goal_coordinates_train_serve_and_older_checkpoints_load_without_them(
+    tmp_path: Path, data_root: Path, cache_dir: Path
+) -> None:
+    """A goal_coords model trains and serves; a checkpoint written before the field existed
+    (its model_config lacks it) loads as the model it was (goal_coords False), same forecasts."""
+    from predictors.dilong.serving import DiLongPredictor
+    from predictors.dilong.training import build_model, save_checkpoint
+    from predictors.protocol import PredictionRequest
+
+    history = np.cumsum(np.full((3, 5, 2), 1.2), axis=1)
+    req = PredictionRequest(history)
+    cfg = _config(tmp_path / "gc", data_root, epochs=1)
+    cfg.model = {**cfg.model, "goal_coords": True}
+    gc = train_dilong(cfg, progress=False)
+    net, _, _ = build_model(load_checkpoint(gc / "best.pt"))
+    assert net.config.goal_coords and net.student_temporal.goal_in is not None
+    assert np.isfinite(
+        DiLongPredictor(gc / "best.pt").predict(req, 4, np.random.default_rng(0)).samples
+    ).all()
+
+    plain = train_dilong(_config(tmp_path / "plain", data_root, epochs=1), progress=False)
+    payload = load_checkpoint(plain / "best.pt")
+    payload.pop("checksums")
+    assert payload["model_config"].pop("goal_coords") is False
+    save_checkpoint(tmp_path / "older.pt", payload)
+    old = DiLongPredictor(tmp_path / "older.pt").predict(req, 4, np.random.default_rng(0)).samples
+    new = DiLongPredictor(plain / "best.pt").predict(req, 4, np.random.default_rng(0)).samples
+    np.testing.assert_array_equal(old, new)
+    del payload["model_config"]["chunk"]  # a field that was always stored is still required
+    save_checkpoint(tmp_path / "other.pt", payload)
+    with pytest.raises(ValueError, match=r"other\.pt.*lacks field\(s\) \['chunk'\]"):
+        DiLongPredictor(tmp_path / "other.pt")
+
+
+def test_calibration_picks_the_best_validation_temperature_into_a_copy(
+    tmp_path: Path, data_root: Path, cache_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from benchmarks.cli.main import main
+    from predictors.dilong.calibration import calibrate_temperature
+
+    run = train_dilong(_config(tmp_path / "cal", data_root, epochs=1), progress=False)
+    source = (run / "best.pt").read_bytes()
+    record = calibrate_temperature(run / "best.pt", tmp_path / "t.pt", (0.7, 1.8), seeds=1, samples=5,
+                                   data_root=data_root, progress=False)  # fmt: skip
+    scores = {float(t): v for t, v in record["val_fde_m"].items()}
+    assert set(scores) == {0.7, 1.8} and record["temperature"] == min(scores, key=scores.__getitem__)
+    assert record["split"] == "val" and record["windows"] > 0 and record["temperature_before"] == 1.8
+    calibrated = load_checkpoint(tmp_path / "t.pt")
+    assert calibrated["model_config"]["temperature"] == record["temperature"]
+    assert calibrated["calibration"] == record
+    for k, v in load_checkpoint(run / "best.pt")["model"].items():
+        torch.testing.assert_close(calibrated["model"][k], v, rtol=0, atol=0)  # weights untouched
+    assert (run / "best.pt").read_bytes() == source
+    # the command line: the table, and a refusal naming what is wrong (exit 2)
+    argv = ["predict", "calibrate", "--checkpoint", str(run / "best.pt"), "--data-root", str(data_root),
+            "--quiet", "--seeds", "1", "--temperatures", "1.0"]  # fmt: skip
+    assert main([*argv, "--out", str(tmp_path / "u.pt")]) == 0
+    assert "<- chosen" in capsys.readouterr().out
+    assert main([*argv, "--out", str(run / "best.pt")]) == 2
+    assert "is the checkpoint itself" in capsys.readouterr().err

@@ -114,6 +114,7 @@ class DiLongConfig:
     use_semantic_map: bool = True  # feed M to the goal and temporal modules
     use_social: bool = True  # social tokens from the neighbours
     use_waypoint: bool = True  # condition on the K_f // 2 waypoint besides the goal
+    goal_coords: bool = False  # the decoder's own tokens also embed the vectors to goal and waypoint
 
     def __post_init__(self) -> None:
         if self.anchor is None:
@@ -200,6 +201,7 @@ class DiLongNet(nn.Module):
             ff_mult=c.ff_mult,
             dropout=c.dropout,
             chunk=c.chunk,
+            goal_coords=c.goal_coords,
         )
 
     # ----------------------------------------------------------------- helpers
@@ -268,11 +270,6 @@ class DiLongNet(nn.Module):
         """The student's heatmap logits z^S (B, K_f, G, G) from its K_p observed rows (B, K_p, 2)."""
         return self.student_goal(self.template.encode(obs, self.config.grid), semantic)
 
-    def _z_hat(self, goal: torch.Tensor, waypoint: torch.Tensor | None) -> torch.Tensor:
-        """Re-encoded condition maps (..., 1 or 2, G, G) of goal (and waypoint) points (..., 2)."""
-        pts = goal[..., None, :] if waypoint is None else torch.stack([goal, waypoint], dim=-2)
-        return self.template.encode(pts, self.config.grid)
-
     # ----------------------------------------------------------------- training
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Total loss ``L_goal + lambda L_traj`` and its named (detached) terms, as in the paper."""
@@ -307,9 +304,9 @@ class DiLongNet(nn.Module):
         origin = traj[:, k_p - 1]
         nb, nb_mask = self._social(batch, origin, k_p)
         wp_s = k_f // 2
-        z_hat_s = u_f[:, [k_f - 1, wp_s]] if c.use_waypoint else u_f[:, [k_f - 1]]
-        mem_s = self.student_temporal.memory(z_hat_s, sem, nb, nb_mask)
+        cond_s = [k_f - 1, wp_s] if c.use_waypoint else [k_f - 1]
         fut = self._norm(traj[:, k_p:], origin)
+        mem_s = self.student_temporal.memory(u_f[:, cond_s], sem, nb, nb_mask, fut[:, cond_s])
         # v and targets in cells relative to the current position (a shift leaves the loss unchanged)
         v_s = self.student_temporal(self._norm(traj[:, :k_p], origin), fut, mem_s) * self.scale
         fut_cells = fut * self.scale
@@ -317,9 +314,9 @@ class DiLongNet(nn.Module):
         traj_t = traj_d = zero
         if self.teacher_temporal is not None:
             wp_t = k_a + (k_f - k_a) // 2
-            z_hat_t = u_f[:, [k_f - 1, wp_t]] if c.use_waypoint else u_f[:, [k_f - 1]]
+            cond_t = [k_f - 1, wp_t] if c.use_waypoint else [k_f - 1]
             nb_t, nb_mask_t = self._social(batch, origin, k_p + k_a)
-            mem_t = self.teacher_temporal.memory(z_hat_t, sem, nb_t, nb_mask_t)
+            mem_t = self.teacher_temporal.memory(u_f[:, cond_t], sem, nb_t, nb_mask_t, fut[:, cond_t])
             obs_t = self._norm(traj[:, : k_p + k_a], origin)
             v_t = self.teacher_temporal(obs_t, fut[:, k_a:], mem_t) * self.scale
             traj_t = self._sq(v_t, fut_cells[:, k_a:])
@@ -387,10 +384,12 @@ class DiLongNet(nn.Module):
                     rel_threshold=c.waypoint_threshold,
                     expectation=c.waypoint_expectation,
                 )
-            z_hat = self._z_hat(goals, waypoints).flatten(0, 1)  # (B * S, 1 or 2, G, G)
+            points = goals[:, :, None] if waypoints is None else torch.stack([goals, waypoints], dim=2)
+            z_hat = self.template.encode(points, c.grid).flatten(0, 1)  # (B * S, 1 or 2, G, G)
             origin = obs[:, -1]
             nb, nb_mask = self._social(batch, origin, c.obs_len)
-            memory = self.student_temporal.memory(z_hat, sem, nb, nb_mask)
+            targets = ((points - origin[:, None, None]) / self.scale).flatten(0, 1)  # (B * S, 1 or 2, 2)
+            memory = self.student_temporal.memory(z_hat, sem, nb, nb_mask, targets)
             obs_n = self._norm(obs, origin).repeat_interleave(s, dim=0)
             future = self.student_temporal.generate(obs_n, memory) * self.scale
             return future.view(b, s, c.pred_len, 2) + origin[:, None, None]

@@ -19,6 +19,12 @@ Agent awareness (AgentFormer's point that attention must know whose token it see
 token-type embeddings: the agent's own tokens, neighbour tokens and map tokens each add their
 own learned type vector.
 
+With ``goal_coords`` every own token also embeds the vectors from its (last) position to the
+goal and the waypoint, given as coordinates with the memory (`Memory.targets`). Without them the
+goal reaches the decoder only through the patches of its heatmap, and a small decoder on a
+coarse crop barely follows it: the shipped `cpu` checkpoint, decoded from the *true* goal and
+waypoint, ends 131 px from the true goal on the SDD test windows (its best-of-20 FDE is 113 px).
+
 Each output predicts the *displacement* to the next position (to each of the next ``chunk``; a
 residual added to the previous position, with a zero-initialised head so an untrained model
 stands still), which trains better
@@ -44,6 +50,7 @@ class Memory:
 
     tokens: torch.Tensor
     valid: torch.Tensor | None = None  # True where a key may be attended; None when all may
+    targets: torch.Tensor | None = None  # (N, goal_channels, 2) normalised goal (and waypoint), or None
 
 
 _NEG_INF = float("-inf")
@@ -224,6 +231,9 @@ class TemporalModule(nn.Module):
     steps instead of ``pred_len``: the decode's cost is per step (a chain of small ops), and the
     observed rows stay one token each. When c does not divide ``pred_len`` the last token's chunk
     runs past the horizon and its extra positions are dropped (only the last chunk is never fed back).
+
+    ``goal_coords`` adds to every own token an embedding of the vectors from its last position to
+    the goal/waypoint coordinates of :meth:`memory`'s ``targets`` (which it then requires).
     """
 
     def __init__(
@@ -242,6 +252,7 @@ class TemporalModule(nn.Module):
         ff_mult: int = 4,
         dropout: float = 0.0,
         chunk: int = 1,
+        goal_coords: bool = False,
     ):
         super().__init__()
         if chunk < 1:
@@ -281,6 +292,8 @@ class TemporalModule(nn.Module):
         # embedded like the observed rows, which keeps one-step checkpoints loadable unchanged
         self.chunk_token = nn.Linear(4 * chunk, d_model) if chunk > 1 else None
         self.step_pos = nn.Parameter(torch.zeros(obs_len + self.n_chunks, d_model))
+        # (target - position) for each goal channel, embedded and added to the own tokens
+        self.goal_in = nn.Linear(2 * goal_channels, d_model, bias=False) if goal_coords else None
         self.blocks = nn.ModuleList(
             _Block(d_model, n_heads, self.kv_heads, ff_mult, dropout) for _ in range(n_layers)
         )
@@ -297,15 +310,26 @@ class TemporalModule(nn.Module):
         semantic: torch.Tensor | None = None,
         neighbours: torch.Tensor | None = None,
         neighbour_mask: torch.Tensor | None = None,
+        targets: torch.Tensor | None = None,
     ) -> Memory:
         """The memory of N = B * S sequences (S samples per agent, agent-major).
 
         ``z_hat`` (N, goal_channels, G, G); ``semantic`` (B, n_semantic, G, G); ``neighbours``
         (B, M, neighbour_len, 2) normalised like the trajectory, ``neighbour_mask`` (B, M,
-        neighbour_len) bool (True = valid row; None = all valid). Per-agent parts are computed
-        once and repeated over the S samples.
+        neighbour_len) bool (True = valid row; None = all valid). ``targets`` (N, goal_channels, 2):
+        the normalised points z_hat encodes, required with ``goal_coords``. Per-agent parts are
+        computed once and repeated over the S samples.
         """
         n = z_hat.shape[0]
+        if self.goal_in is not None:
+            expected = (n, self.goal_channels, 2)
+            if targets is None or tuple(targets.shape) != expected:
+                got = None if targets is None else tuple(targets.shape)
+                raise ValueError(
+                    f"this temporal module embeds goal coordinates: targets must be {expected}, got {got}"
+                )
+        else:
+            targets = None
         for extra in (semantic, neighbours):
             if extra is not None and n % extra.shape[0]:
                 raise ValueError(
@@ -321,7 +345,7 @@ class TemporalModule(nn.Module):
             tokens = tokens + per_agent.repeat_interleave(n // b, dim=0)
         tokens = tokens + self.patch_pos + self.type_emb.weight[_TYPE_MAP]
         if self.social is None or neighbours is None or neighbours.shape[1] == 0:
-            return Memory(tokens)
+            return Memory(tokens, targets=targets)
         b, m, k = neighbours.shape[:3]
         if k != self.neighbour_len:
             raise ValueError(
@@ -337,12 +361,20 @@ class TemporalModule(nn.Module):
         valid = torch.cat([map_valid, neighbour_mask.any(-1)], dim=1)
         reps = n // b
         tokens = torch.cat([tokens, social.repeat_interleave(reps, dim=0)], dim=1)
-        return Memory(tokens, valid.repeat_interleave(reps, dim=0))
+        return Memory(tokens, valid.repeat_interleave(reps, dim=0), targets)
 
-    def _embed_obs(self, obs: torch.Tensor) -> torch.Tensor:
+    def _goal_term(self, positions: torch.Tensor, memory: Memory) -> torch.Tensor | int:
+        """Embedded vectors (N, T, d) from positions (N, T, 2) to the memory's targets; 0 without."""
+        if self.goal_in is None:
+            return 0
+        assert memory.targets is not None  # memory() enforces it
+        to_targets = memory.targets[:, None].to(positions.dtype) - positions[:, :, None]  # (N, T, G, 2)
+        return self.goal_in(to_targets.flatten(-2))
+
+    def _embed_obs(self, obs: torch.Tensor, memory: Memory) -> torch.Tensor:
         """Tokens (N, obs_len, d) of the observed rows: (position, displacement), position, type."""
         prev = torch.cat([obs[:, :1], obs[:, :-1]], dim=1)
-        x = self.token(torch.cat([obs, obs - prev], dim=-1))
+        x = self.token(torch.cat([obs, obs - prev], dim=-1)) + self._goal_term(obs, memory)
         return x + self.step_pos[: self.obs_len] + self.type_emb.weight[_TYPE_SELF]
 
     def _future_token(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -372,7 +404,8 @@ class TemporalModule(nn.Module):
         chunks = torch.stack([fed, fed - prev], dim=2)  # (N, (k-1) c, 2 [position, displacement], 2)
         chunks = chunks.view(n, k - 1, c, 2, 2).transpose(2, 3).reshape(n, k - 1, 4 * c)
         w, const = self._future_token()
-        x = torch.cat([self._embed_obs(obs), chunks @ w + const[:-1]], dim=1)
+        fut_x = chunks @ w + const[:-1] + self._goal_term(fed[:, c - 1 :: c], memory)
+        x = torch.cat([self._embed_obs(obs, memory), fut_x], dim=1)
         for block in self.blocks:
             x = block(x, block.cross_kv(memory))
         # each chunk continues from the true position before it
@@ -392,7 +425,7 @@ class TemporalModule(nn.Module):
         n, length = obs.shape[0], self.obs_len + self.n_chunks - 1
         crosses = [block.cross_kv(memory) for block in self.blocks]
         decoders = [_DecodeBlock(b, c, length) for b, c in zip(self.blocks, crosses, strict=True)]
-        x = self._embed_obs(obs)
+        x = self._embed_obs(obs, memory)
         for block, cross, fold in zip(self.blocks, crosses, decoders, strict=True):
             x = block(x, cross, (fold.keys, fold.values))
         w, const = self._future_token()
@@ -400,6 +433,8 @@ class TemporalModule(nn.Module):
         out = [pos]
         for step in range(self.obs_len, length):
             x = torch.addmm(const[step - self.obs_len], torch.cat([pos, delta], dim=1).view(n, -1), w)
+            if self.goal_in is not None:
+                x = x + self._goal_term(pos[:, -1:], memory)[:, 0]
             for fold in decoders:
                 x = fold.step(x, step)
             delta, pos = self._to_positions(x, pos[:, -1])

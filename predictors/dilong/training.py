@@ -60,6 +60,10 @@ CHECKPOINT_VERSION = 2  # 2: content checksums (payload and file); 1 had none
 #: Train-config fields a resumed run may differ in: where it runs, and for how long.
 RESUMABLE_DIFFERENCES = ("out", "epochs", "threads", "device", "data_root")
 
+#: Fields added to a stored section after its checkpoints shipped, with the value that reproduces
+#: what those checkpoints did (filled in when absent; any other missing field is refused).
+ADDED_FIELDS: dict[str, dict[str, Any]] = {"model_config": {"goal_coords": False}}
+
 #: What a run writes into its folder (``--overwrite`` removes these, and only these).
 RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.json", "tensorboard")
 
@@ -461,10 +465,11 @@ def _check_section(payload: dict[str, Any], section: str, cls: type, where: str)
         raise ValueError(
             f"{where}: {section} has unknown field(s) {_shown(unknown, 120)} (written by another version?)"
         )
-    missing = [k for k in known if k not in cfg]
+    added = ADDED_FIELDS.get(section, {})
+    missing = [k for k in known if k not in cfg and k not in added]
     if missing:
         raise ValueError(f"{where}: {section} lacks field(s) {missing} (written by another version?)")
-    return cfg
+    return {**{k: v for k, v in added.items() if k not in cfg}, **cfg}
 
 
 def _check_number(
@@ -598,12 +603,14 @@ def validate(net: DiLongNet, dataset: WindowDataset, indices: np.ndarray, sample
 
 
 # --------------------------------------------------------------------------- training
-def _load_split(config: DiLongTrainConfig, split: str, root: DataRoot) -> Windows:
+def load_split(config: DiLongTrainConfig, split: str, root: DataRoot) -> Windows:
+    """The run's windows of ``split`` (train, or val carved from it by video)."""
     window = None if config.dataset == "sdd" else window_config(config)
     return catalog.load_windows(TRAIN_DATASETS[config.dataset], config.setting, split, root, config=window)
 
 
-def _scene_maps(config: DiLongTrainConfig, root: DataRoot) -> SceneMaps:
+def scene_maps(config: DiLongTrainConfig, root: DataRoot) -> SceneMaps:
+    """The semantic maps the run's windows are cropped from."""
     if config.dataset in ("sdd", "sdd-raw"):
         # a raw video without a mask trains unlabeled, as serving treats it; the processed splits need all
         return SceneMaps.from_data_root(root, strict=config.dataset == "sdd")
@@ -638,8 +645,8 @@ def train_dilong(
         _remove_run_files(out, keep=("config.json",) if resume else ())
     out.mkdir(parents=True, exist_ok=True)
     root = DataRoot.resolve(config.data_root)  # once: the splits and the maps read the same root
-    train_w = _load_split(config, "train", root)
-    val_w = _load_split(config, "val", root)
+    train_w = load_split(config, "train", root)
+    val_w = load_split(config, "val", root)
     if config.max_train_windows is not None:
         train_w = train_w.select(np.arange(min(len(train_w), config.max_train_windows)))
     if len(train_w) == 0 or len(val_w) == 0:
@@ -649,7 +656,7 @@ def train_dilong(
         )
     spec = crop_spec(config)
     mcfg = model_config(config, train_w.obs_len, train_w.pred_len)
-    maps = _scene_maps(config, root)
+    maps = scene_maps(config, root)
     train_ds = WindowDataset(train_w, maps, spec, augment=config.augment, seed=config.seed)
     val_ds = WindowDataset(val_w, maps, spec, augment=False, seed=config.seed)
     val_idx = np.random.default_rng([config.seed, 2]).permutation(len(val_w))[: config.val_max_windows]
@@ -671,9 +678,10 @@ def train_dilong(
     history: list[dict[str, Any]] = []
     if previous is not None:
         for key in ("model_config", "crop", "train_windows", "val_windows", "val_scenes", "fps"):
-            if _plain(previous[key]) != _plain(meta[key]):
+            before = {**ADDED_FIELDS.get(key, {}), **previous[key]} if key in ADDED_FIELDS else previous[key]
+            if _plain(before) != _plain(meta[key]):
                 raise ValueError(
-                    f"--resume: {last} was trained with another {key} ({_plain(previous[key])}, now "
+                    f"--resume: {last} was trained with another {key} ({_plain(before)}, now "
                     f"{_plain(meta[key])}): the code or the data changed; train into another --out"
                 )
         net.load_state_dict(previous["model"])

@@ -1,0 +1,95 @@
+"""Choosing a trained Di-Long's sampling temperature on its validation windows.
+
+Goals and waypoints are drawn from ``sigmoid(logits / T)``; Y-Net's T = 1.8 (long term) suits
+its sharp heatmaps (a 4-pixel Gaussian at a quarter of SDD's resolution). The `cpu` preset's
+cells are 2 m, so its targets are far wider and its maps already spread: a higher T spreads
+the samples further from the mass. T is a test-time knob, so it is chosen here, after training,
+by the student's best-of-K FDE on the **validation** windows (the ones training selected its
+checkpoint on, carved from the training split by video), never on the test split. The chosen T
+is written into a copy of the checkpoint (its ``model_config``), with a ``calibration`` record of
+every T tried; the weights are unchanged.
+
+    dilong predict calibrate --checkpoint runs/x/best.pt --out runs/x/calibrated.pt
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from predictors.data.root import DataRoot, DataRootLike
+from predictors.dilong.dataset import WindowDataset
+from predictors.dilong.training import (
+    DiLongTrainConfig,
+    build_model,
+    load_checkpoint,
+    load_split,
+    save_checkpoint,
+    scene_maps,
+    validate,
+)
+
+#: The temperatures tried by default: around 1 (the map as trained) and up to Y-Net's 1.8.
+TEMPERATURES = (0.5, 0.7, 1.0, 1.3, 1.8)
+
+
+def calibrate_temperature(
+    checkpoint: str | Path,
+    out: str | Path,
+    temperatures: tuple[float, ...] = TEMPERATURES,
+    seeds: int = 3,
+    samples: int = 20,
+    data_root: DataRootLike = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score each temperature on the checkpoint's validation windows, write the best into ``out``.
+
+    Returns the ``calibration`` record stored with it: the temperatures, the validation FDE
+    (metres, mean over ``seeds`` sampling seeds) of each, the chosen one and the one before.
+    """
+    if not temperatures or any(not (t > 0) for t in temperatures):
+        raise ValueError(f"temperatures must be positive numbers, got {list(temperatures)}")
+    if seeds < 1 or samples < 1:
+        raise ValueError(f"seeds and samples must be at least 1, got {seeds} and {samples}")
+    checkpoint, out = Path(checkpoint), Path(out)
+    if out.resolve() == checkpoint.resolve():
+        raise ValueError(f"--out {out} is the checkpoint itself: write the calibrated copy elsewhere")
+    payload = load_checkpoint(checkpoint)
+    net, spec, stored = build_model(payload, checkpoint)
+    fields = {f.name for f in dataclasses.fields(DiLongTrainConfig)}
+    config = DiLongTrainConfig(**{k: v for k, v in stored.items() if k in fields})
+    root = DataRoot.resolve(data_root)
+    val = load_split(config, "val", root)
+    if len(val) == 0:
+        raise ValueError(
+            f"{checkpoint}: its validation split ({config.dataset} {config.setting}-term) is empty"
+        )
+    dataset = WindowDataset(val, scene_maps(config, root), spec)
+    rows = np.arange(len(val))
+    before = float(net.config.temperature)
+    scores: dict[float, list[float]] = {}
+    for t in tqdm(temperatures, desc="temperatures", disable=not progress):
+        net.config.temperature = float(t)
+        scores[float(t)] = [validate(net, dataset, rows, samples, seed)["val_fde_m"] for seed in range(seeds)]
+    mean = {t: float(np.mean(v)) for t, v in scores.items()}
+    best = min(mean, key=mean.__getitem__)
+    record = {
+        "split": "val",
+        "windows": len(val),
+        "scenes": sorted(val.counts_by_scene()),
+        "samples": samples,
+        "seeds": seeds,
+        "source": str(checkpoint),
+        "temperature_before": before,
+        "temperature": best,
+        "val_fde_m": {str(t): v for t, v in mean.items()},
+    }
+    calibrated = {k: v for k, v in payload.items() if k != "checksums"}
+    calibrated["model_config"] = {**payload["model_config"], "temperature": best}
+    calibrated["calibration"] = record
+    save_checkpoint(out, calibrated)
+    return record
