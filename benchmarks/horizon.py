@@ -1,14 +1,17 @@
 """The paper's Fig. 4 on the data present: best-of-20 ADE/FDE as the prediction horizon grows.
 
 For each horizon t_f (default 10, 20, ..., 60 s) windows of 5 s observed + t_f s future at 1 fps
-are cut from the scenes (default: the raw SDD annotations present; ``--dataset ind`` where the
-data root has inD, the paper's dataset for this figure), split by video. The baselines (cv,
+are scored. On SDD, horizons up to 30 s use the processed Y-Net windows (5 + 30 s) with their
+future cut to t_f, so every such horizon trains on Y-Net's 1,064 training windows and is scored
+on its 330 test windows; longer horizons have no processed windows and are cut from the raw SDD
+annotations present (split by video, overlapping every ``--stride`` s, default 5 s, because long
+windows are few; fewer and fewer tracks last that long, so say how many windows each point
+rests on: the table does). ``--dataset ind`` (where the data root has inD, the paper's dataset
+for this figure) and the plaza cut every horizon from their scenes. The baselines (cv,
 cv-sampled fitted on that horizon's training windows, linear) and a Di-Long trained with the
-``cpu`` preset on that horizon's training windows are scored on its test windows. The processed
-Y-Net files fix t_f = 30 s, so they cannot serve here. The crop grows with longer horizons
-(2 m per cell x max(t_f, 30 s) / 30 s) so the 32-cell grid keeps covering the walk. Each
-horizon is scored on its own test windows: longer ones keep only the longer tracks. Windows overlap
-(``--stride``, default 5 s) because long windows of the raw videos are few.
+``cpu`` preset on that horizon's training windows are scored on its test windows. The crop grows
+with longer horizons (2 m per cell x max(t_f, 30 s) / 30 s) so the 32-cell grid keeps covering
+the walk.
 
     python -m benchmarks.horizon [--data-root R] [--out DIR] [--epochs 15] [--quick]
         [--backend ray [--address ADDR]]
@@ -47,6 +50,7 @@ BASELINES = ("cv", "cv-sampled", "linear")
 #: benchmark dataset -> (catalog dataset of the test windows, Di-Long training dataset)
 DATASETS = {"sdd": ("sdd", "sdd-raw"), "ind": ("ind", "ind"), "synthetic": ("synthetic", "synthetic")}
 OBS_LEN = 5
+YNET_HORIZON = 30  # seconds of future the processed Y-Net windows hold (SDD horizons up to it use them)
 BASE_METERS_PER_CELL = 2.0  # the cpu preset's long-term crop, made for t_f = 30 s
 
 
@@ -82,10 +86,13 @@ def jobs(
     with_dilong: bool = True,
 ) -> list[Job]:
     """The sweep's jobs: per horizon the baselines' scorings, then Di-Long's training and scoring."""
-    _, train_dataset = DATASETS[dataset]
     planned = []
     for horizon in horizons:
-        window = {"obs_len": OBS_LEN, "pred_len": horizon, "fps": 1.0, "stride": stride}
+        windows_of, train_dataset = sources(dataset, horizon)
+        if windows_of == "sdd-processed":
+            window = {"pred_len": horizon}  # the Y-Net windows, their future cut
+        else:
+            window = {"obs_len": OBS_LEN, "pred_len": horizon, "fps": 1.0, "stride": stride}
         where = {"dataset": dataset, "window": window, "budget": scoring(budget), "data_root": data_root}
         for name in BASELINES:
             planned.append(
@@ -108,20 +115,28 @@ def jobs(
     return planned
 
 
+def sources(dataset: str, horizon: int) -> tuple[str, str]:
+    """(catalog dataset of the windows, Di-Long training dataset) of one horizon."""
+    if dataset == "sdd" and horizon <= YNET_HORIZON:
+        return "sdd-processed", "sdd"
+    return DATASETS[dataset]
+
+
 def _windows(dataset: str, window: dict[str, Any], budget: SweepBudget, data_root: str | None) -> tuple:
     """(training windows, capped test windows, the record's where-fields) of one horizon."""
     from predictors.data import catalog
     from predictors.data.windows import WindowConfig
 
-    windows_of, _ = DATASETS[dataset]
-    config = WindowConfig(**window)
+    horizon = window["pred_len"]
+    windows_of, _ = sources(dataset, horizon)
+    config = WindowConfig.preset("long", **window)
     train = catalog.load_windows(windows_of, "long", "train", data_root, config=config)
     test = cap(catalog.load_windows(windows_of, "long", "test", data_root, config=config),
                budget.max_test_windows)  # fmt: skip
     return (
         train,
         test,
-        {"horizon_s": window["pred_len"], "train_windows": len(train), "test_windows": len(test)},
+        {"horizon_s": horizon, "windows": windows_of, "train_windows": len(train), "test_windows": len(test)},
     )
 
 
@@ -175,7 +190,8 @@ def markdown(payload: dict[str, Any]) -> str:
     rows = []
     for h in horizons:
         first = next(r for r in records if r["horizon_s"] == h)
-        cells = [f"{h} s", f"{first['train_windows']} / {first['test_windows']}"]
+        cut = " (Y-Net, future cut)" if first.get("windows") == "sdd-processed" else ""
+        cells = [f"{h} s", f"{first['train_windows']} / {first['test_windows']}{cut}"]
         for m in methods:
             r = by.get((h, m))
             cells.append("-" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}")
@@ -228,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     if not records:
         return report_failures(NAME, failed) or 1
     data = {
-        "sdd": "raw SDD annotations present under the data root, split by video",
+        "sdd": f"SDD: the Y-Net windows with their future cut to t_f up to {YNET_HORIZON} s, raw SDD "
+        "annotations present under the data root (split by video) beyond",
         "ind": "inD recordings, split by recording",
         "synthetic": "the embedded plaza",
     }[dataset]
@@ -237,10 +254,10 @@ def main(argv: list[str] | None = None) -> int:
         args,
         dataset,
         budget,
-        data=f"{data}; {OBS_LEN} s observed at 1 fps, windows every {args.stride} s",
+        data=f"{data}; {OBS_LEN} s observed at 1 fps, windows cut from scenes every {args.stride} s",
         differs_from_paper="the paper uses inD and its full 500-epoch training; here "
         f"{dataset} with the cpu preset for {budget.epochs} epochs per horizon, each horizon scored on "
-        "its own windows (longer horizons keep only longer tracks), std over sampling seeds only",
+        "its own windows (beyond 30 s on SDD only the longer raw tracks), std over sampling seeds only",
         records=records,
         **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )

@@ -54,6 +54,24 @@ def test_horizon_markdown_from_payload_alone() -> None:
     assert rows["20 s"] == ["10 / 4", "3.00 / 6.00", "-"]  # no dilong row at 20 s
 
 
+def test_sdd_horizons_up_to_30_s_train_and_score_on_the_ynet_windows_cut(
+    tmp_path: Path, data_root: Path, cache_dir: Path
+) -> None:
+    """On SDD a horizon <= 30 s plans its jobs on the processed Y-Net windows with the future cut
+    (dataset sdd, window pred_len only); a longer one on the raw annotations; the windows agree."""
+    from benchmarks.sweeps import SweepBudget
+
+    planned = {j.name: j for j in horizon.jobs("sdd", [10, 40], SweepBudget(), str(data_root), tmp_path, 5)}
+    short, long = planned["10 s: dilong training"].config, planned["40 s: dilong training"].config
+    assert (short["dataset"], short["window"]) == ("sdd", {"pred_len": 10})
+    assert long["dataset"] == "sdd-raw" and long["window"]["stride"] == 5
+    assert planned["10 s: cv"].config["window"] == {"pred_len": 10}
+    train, test, where = horizon._windows("sdd", {"pred_len": 10}, SweepBudget(), str(data_root))
+    assert (where["train_windows"], where["test_windows"], where["windows"]) == (1064, 330, "sdd-processed")
+    assert train.fut.shape[1] == test.fut.shape[1] == 10
+    assert horizon.sources("synthetic", 10) == horizon.DATASETS["synthetic"]
+
+
 def test_teacher_length_quick_sweeps_the_anchor(tmp_path: Path, cache_dir: Path) -> None:
     out = tmp_path / "results"
     argv = ["--quick", "--quiet", "--out", str(out), "--runs", str(tmp_path / "runs")]

@@ -35,6 +35,22 @@ def test_longterm_csv_windows(data_root: Path, cache_dir: Path) -> None:
     assert test.scene_of(i) == "sdd:" + first["sceneId"].replace("_", "/video")
 
 
+def test_a_shorter_horizon_cuts_the_same_windows_future(data_root: Path, cache_dir: Path) -> None:
+    full = catalog.load_windows("sdd-processed", "long", "train", data_root)
+    cut = catalog.load_windows("sdd-processed", "long", "train", data_root,
+                               config=WindowConfig.preset("long", pred_len=10))  # fmt: skip
+    assert len(cut) == len(full) == 1064 and cut.fut.shape[1:] == (10, 2)
+    np.testing.assert_array_equal(cut.fut, full.fut[:, :10])
+    np.testing.assert_array_equal(cut.obs, full.obs)
+    np.testing.assert_array_equal(cut.neighbour_mask, full.neighbour_mask[:, :, :15])
+    with pytest.raises(ValueError, match=r"only a shorter pred_len, cut from their future, may differ"):
+        catalog.load_windows("sdd-processed", "long", "test", data_root,
+                             config=WindowConfig.preset("long", pred_len=40))  # fmt: skip
+    with pytest.raises(ValueError, match=r"fixed \(5 \+ 30 steps at 1 fps\)"):
+        catalog.load_windows("sdd-processed", "long", "test", data_root,
+                             config=WindowConfig.preset("long", stride=5))  # fmt: skip
+
+
 def test_trajnet_short_windows_in_metres(data_root: Path, cache_dir: Path) -> None:
     test = catalog.load_windows("sdd-processed", "short", "test", data_root)
     assert len(test) == 2191 and test.obs.shape[1:] == (8, 2) and test.fut.shape[1:] == (12, 2)

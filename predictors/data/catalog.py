@@ -7,6 +7,7 @@ Scene ids carry their dataset: ``sdd:gates/video2``, ``ind:07``, ``eth-ucy:biwi_
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import functools
 import logging
@@ -218,11 +219,27 @@ def processed_windows(
 
     ``test`` is the published test split; ``train`` and ``val`` divide the published training
     split by video (``split_spec``: its ``test`` list is ignored here, the files define test).
+    The files fix the windows; ``config`` may only shorten ``pred_len``, which cuts each
+    window's future (the same windows, a shorter horizon: e.g. Y-Net's 1,064 training windows
+    for every t_f <= 30 s).
     """
     if split not in SPLIT_NAMES:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLIT_NAMES}")
     root = DataRoot.resolve(data_root).require()
-    config = config or WindowConfig.preset(setting)
+    preset = WindowConfig.preset(setting)
+    config = config or preset
+    cut = None
+    if config != preset:
+        if (
+            dataclasses.replace(config, pred_len=preset.pred_len) != preset
+            or config.pred_len > preset.pred_len
+        ):
+            raise ValueError(
+                f"the processed SDD {setting}-term windows are fixed ({preset.obs_len} + {preset.pred_len} "
+                f"steps at {preset.fps:g} fps); only a shorter pred_len, cut from their future, may "
+                f"differ (got {config.to_dict()})"
+            )
+        cut, config = config.pred_len, preset
     source = "test" if split == "test" else "train"
     files = sdd_processed.input_files(root, setting, source)
     cache = cache or ArrayCache()
@@ -233,6 +250,8 @@ def processed_windows(
 
     arrays, meta, _ = cache.get_or_build(f"sdd-processed-{setting}-{source}", key, build)
     windows = Windows.from_arrays(arrays, meta)
+    if cut is not None:
+        windows = windows.truncated(cut)
     if split == "test":
         return windows
     spec = split_spec or SplitSpec()

@@ -129,6 +129,27 @@ class Windows:
             meta=dict(self.meta),
         )
 
+    def truncated(self, pred_len: int) -> Windows:
+        """The same windows with only the first ``pred_len`` future steps (and neighbour rows)."""
+        if not 1 <= pred_len <= self.pred_len:
+            raise ValueError(
+                f"can cut these windows' {self.pred_len} future steps to 1..{self.pred_len}, not {pred_len}"
+            )
+        rows = self.obs_len + pred_len
+        return Windows(
+            obs=self.obs,
+            fut=self.fut[:, :pred_len],
+            scene_index=self.scene_index,
+            scene_ids=list(self.scene_ids),
+            meters_per_pixel=self.meters_per_pixel,
+            agent_id=self.agent_id,
+            start_frame=self.start_frame,
+            fps=self.fps,
+            neighbours=self.neighbours[:, :, :rows],
+            neighbour_mask=self.neighbour_mask[:, :, :rows],
+            meta=dict(self.meta),
+        )
+
     def in_scenes(self, scene_ids: Sequence[str]) -> Windows:
         wanted = {i for i, s in enumerate(self.scene_ids) if s in set(scene_ids)}
         return self.select(np.isin(self.scene_index, list(wanted)))

@@ -147,12 +147,19 @@ def resolve_config(config: DiLongTrainConfig, overrides: dict[str, Any] | None =
         raise ValueError(
             f"unknown training dataset {config.dataset!r}; expected one of {sorted(TRAIN_DATASETS)}"
         )
-    if config.window and config.dataset == "sdd":
+    if config.window and config.dataset == "sdd" and set(config.window) != {"pred_len"}:
         raise ValueError(
-            "window overrides need dataset sdd-raw, ind or synthetic: the processed SDD files fix the "
-            f"windows (got window={config.window})"
+            "the processed SDD files fix the windows: with dataset sdd only a shorter pred_len (their "
+            f"future cut) may be set; other window overrides need sdd-raw, ind or synthetic (got "
+            f"window={config.window})"
         )
-    window_config(config)  # unknown window fields fail here, before any data is read
+    window = window_config(config)  # unknown window fields fail here, before any data is read
+    fixed = WindowConfig.preset(config.setting).pred_len
+    if config.dataset == "sdd" and window.pred_len > fixed:
+        raise ValueError(
+            f"the processed SDD {config.setting}-term windows have {fixed} future steps: window pred_len "
+            f"may cut them to 1..{fixed}, got {window.pred_len}"
+        )
     preset = PRESETS[config.preset]
     explicit = overrides or {}
     values = config.to_dict()
@@ -605,7 +612,7 @@ def validate(net: DiLongNet, dataset: WindowDataset, indices: np.ndarray, sample
 # --------------------------------------------------------------------------- training
 def load_split(config: DiLongTrainConfig, split: str, root: DataRoot) -> Windows:
     """The run's windows of ``split`` (train, or val carved from it by video)."""
-    window = None if config.dataset == "sdd" else window_config(config)
+    window = None if config.dataset == "sdd" and not config.window else window_config(config)
     return catalog.load_windows(TRAIN_DATASETS[config.dataset], config.setting, split, root, config=window)
 
 
