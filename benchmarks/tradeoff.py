@@ -1,0 +1,300 @@
+"""The CPU preset's trade-off at convergence: candidate Di-Long configurations, each trained to a
+plateau, in one table of test accuracy, training time and forecast latency.
+
+Each candidate (`CANDIDATES`) changes one thing that limits long-term accuracy on a CPU: how the
+decoder learns where the goal is, how blurred the heatmap targets are, the crop's resolution. Each
+trains ``--epochs`` (default 100) with seed 0 on the Y-Net long-term training windows as a grid
+job (`benchmarks.sweeps.training_job`: resumed after a kill, skipped once finished; ``--epochs``
+above a finished run's trains it further), and is then
+
+- calibrated: its sampling temperature chosen on the validation windows
+  (`predictors.dilong.calibration`, ``calibrated.pt`` beside ``best.pt``), as the shipped
+  checkpoint is too (the row "shipped, calibrated");
+- scored on the long-term test split: best-of-20 ADE/FDE (px), KDE-NLL and miss rate, mean +- std
+  over ``--seeds`` sampling seeds of its calibrated best-validation checkpoint;
+- timed: one forecast of 20 pedestrians x 20 samples x 30 s on the test scene with the most
+  windows, every candidate and the shipped checkpoint (the current preset) called in turn in
+  each of ``--repeats`` rounds in this process, so the ratio to the shipped one is same-run;
+- judged for convergence from its ``metrics.csv``: the best validation FDE of the last quarter
+  of its epochs against the best before them (under 3 % better: plateaued).
+
+The training wall time is the sum of the epochs' seconds in ``metrics.csv`` (training and
+validation; other jobs sharing the cores slow it). ``--quick`` trains tiny models on the embedded
+plaza for a few seconds (CI); its numbers mean nothing.
+
+    python -m benchmarks.tradeoff [--candidates cpu cpu-goal ...] [--epochs 100] [--runs DIR]
+        [--repeats 30] [--latency-threads 2] [--backend ray]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
+from benchmarks.sweeps import SweepBudget, check_budget_args, report_failures, run_jobs, training_job
+from predictors.data.root import DataRoot
+from predictors.tables import format_table
+
+NAME = "tradeoff"
+#: A candidate still gaining this much validation FDE in its last quarter of epochs has not plateaued.
+PLATEAU_GAIN = 0.03
+LATENCY_AGENTS = 20
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A `cpu`-preset variant: what it changes, and its DiLongConfig and CropSpec overrides."""
+
+    change: str
+    model: dict[str, Any] = field(default_factory=dict)
+    crop: dict[str, Any] = field(default_factory=dict)
+
+
+CANDIDATES: dict[str, Candidate] = {
+    "cpu-v1": Candidate("32 x 32 cells at 2 m; the decoder sees the goal only as heatmap patches"),
+    "cpu-goal": Candidate("+ goal and waypoint coordinates in the decoder's tokens", {"goal_coords": True}),
+    "cpu-goal-s1": Candidate(
+        "+ heatmaps of sigma 1 cell (2 m) instead of 2 cells (4 m)", {"goal_coords": True, "sigma": 1.0}
+    ),
+    "grid64-goal-s1": Candidate(
+        "64 x 64 cells at 1 m, goal coordinates, sigma 1 cell (1 m)",
+        {"goal_coords": True, "sigma": 1.0},
+        {"grid": 64, "meters_per_cell": 1.0},
+    ),
+}
+
+
+def convergence(metrics_csv: Path) -> dict[str, Any]:
+    """Epochs, best epoch, wall seconds and the last quarter's validation gain of a run's CSV."""
+    with open(metrics_csv, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise ValueError(f"{metrics_csv} holds no epochs")
+    fde = [float(r["val_fde_m"]) for r in rows]
+    px = [float(r["val_fde_px"]) for r in rows] if "val_fde_px" in rows[0] else None
+    best = min(range(len(fde)), key=fde.__getitem__)
+    tail = max(1, len(fde) // 4)
+    before = min(fde[:-tail]) if len(fde) > tail else float("nan")
+    gain = (before - min(fde[-tail:])) / before if before == before and before > 0 else None
+    return {
+        "epochs": len(rows),
+        "best_epoch": int(rows[best]["epoch"]),
+        "best_val_fde_m": fde[best],
+        "train_seconds": sum(float(r["seconds"]) for r in rows),
+        "last_quarter_gain": gain,
+        "plateaued": gain is not None and gain < PLATEAU_GAIN,
+        "val_fde_m": fde,
+        "val_fde_px": px,
+    }
+
+
+def time_interleaved(predictors: dict[str, Any], request: Any, repeats: int, samples: int) -> dict[str, dict]:
+    """Median and minimum ms of one ``predict`` per predictor, all called in turn in each round.
+
+    Interleaving gives every predictor the same share of this host's speed swings, so their
+    ratios hold even where the absolute figures drift.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for predictor in predictors.values():  # warm-up: first-call allocations and oneDNN's plans
+        predictor.predict(request, samples, rng)
+    times: dict[str, list[float]] = {name: [] for name in predictors}
+    for _ in range(repeats):
+        for name, predictor in predictors.items():
+            t0 = time.perf_counter()
+            predictor.predict(request, samples, rng)
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return {
+        n: {"median_ms": statistics.median(t), "min_ms": min(t), "repeats": len(t)} for n, t in times.items()
+    }
+
+
+def run(
+    names: list[str],
+    budget: SweepBudget,
+    dataset: str,
+    data_root: str | None,
+    runs: Path,
+    repeats: int,
+    threads: int,
+    progress: bool = True,
+    runner: Any = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """(one record per candidate plus the shipped checkpoint's, failed trainings by job name)."""
+    import torch
+
+    from benchmarks.throughput.latency import latency_request, latency_windows
+    from predictors.dilong.calibration import calibrate_temperature
+    from predictors.dilong.serving import DEFAULT_CHECKPOINT
+    from predictors.dilong.training import load_checkpoint
+    from predictors.evaluation import EvalConfig, evaluate, load_eval_windows
+    from predictors.registry import make_predictor
+
+    train_set = "sdd" if dataset == "sdd" else "synthetic"
+    jobs = [training_job(f"train:{n}", runs / n, train_set, budget, data_root, model=CANDIDATES[n].model,
+                         crop=CANDIDATES[n].crop) for n in names]  # fmt: skip
+    grid = run_jobs(jobs, runs, runner, progress, "trade-off trainings")
+    torch.set_num_threads(threads)
+    checkpoints = {"shipped": Path(DEFAULT_CHECKPOINT)}
+    calibrations = {}
+    # the shipped checkpoint is SDD's: its validation windows exist only there (not in --quick)
+    shipped = [("shipped", Path(DEFAULT_CHECKPOINT))] if dataset == "sdd" else []
+    for label, best in shipped + [(n, runs / n / "best.pt") for n in names if f"train:{n}" in grid.results]:
+        folder = runs if label == "shipped" else best.parent
+        target = folder / f"{label}-calibrated.pt" if label == "shipped" else folder / "calibrated.pt"
+        if not target.is_file() or target.stat().st_mtime < best.stat().st_mtime:
+            calibrate_temperature(best, target, seeds=budget.seeds, samples=budget.samples,
+                                  data_root=data_root, progress=False)  # fmt: skip
+        key = "shipped, calibrated" if label == "shipped" else label
+        checkpoints[key] = target
+        calibrations[key] = load_checkpoint(target)["calibration"]
+    windows = load_eval_windows(EvalConfig(dataset=dataset, data_root=data_root))
+    predictors = {
+        label: make_predictor("dilong", checkpoint=str(path)) for label, path in checkpoints.items()
+    }
+    records = []
+    for label, path in checkpoints.items():
+        cfg = EvalConfig(predictor="dilong", dataset=dataset, seeds=budget.seeds, samples=budget.samples,
+                         checkpoint=str(path), data_root=data_root)  # fmt: skip
+        scores = evaluate(cfg, progress=False, windows=windows, predictor=predictors[label])
+        record = {"candidate": label, "checkpoint": str(path), **{k: scores.get(k) for k in _SCORE_KEYS}}
+        record["temperature"] = float(load_checkpoint(path)["model_config"]["temperature"])
+        record["calibration"] = calibrations.get(label)
+        if label == "shipped":
+            record["change"] = "the checkpoint shipped in predictors/dilong/checkpoints (the current preset)"
+        elif label == "shipped, calibrated":
+            record["change"] = "the same weights, sampling temperature chosen on validation"
+        else:
+            c = CANDIDATES[label]
+            record.update({"change": c.change, "model": c.model, "crop": c.crop})
+            record.update(convergence(runs / label / "metrics.csv"))
+        records.append(record)
+    source = "sdd-processed" if dataset == "sdd" else "synthetic"
+    lw, rows, context, scene = latency_windows(data_root, source)
+    request = latency_request(lw, rows, context, LATENCY_AGENTS)
+    timing = time_interleaved(predictors, request, repeats, budget.samples)
+    base = timing["shipped"]["median_ms"]
+    for record in records:
+        t = timing[record["candidate"]]
+        record["latency"] = {**t, "ratio_to_shipped": t["median_ms"] / base, "scene": scene,
+                             "agents": LATENCY_AGENTS, "threads": threads}  # fmt: skip
+    return records, grid.failed
+
+
+_SCORE_KEYS = ("ade", "ade_std", "fde", "fde_std", "kde_nll", "kde_nll_std", "miss_rate", "miss_rate_std",
+               "unit", "n_agents")  # fmt: skip
+
+
+def markdown(payload: dict[str, Any]) -> str:
+    """The trade-off table: accuracy, training, latency and convergence per candidate."""
+    unit = payload["records"][0].get("unit", "px")
+    head = (f"**Di-Long candidates on {payload['dataset']} long-term test** (best of {payload['samples']}; "
+            f"{unit}; mean +- std over {payload['seeds']} sampling seeds of one training seed; latency: "
+            f"{LATENCY_AGENTS} pedestrians x {payload['samples']} samples x 30 s, median (min) of "
+            f"{payload['repeats']} interleaved calls, {payload['latency_threads']} threads)\n")  # fmt: skip
+
+    def pm(r: dict, key: str) -> str:
+        v, s = r.get(key), r.get(f"{key}_std")
+        spread = s is not None and payload["seeds"] > 1  # one seed has no spread to show
+        return "-" if v is None else f"{v:.2f}" + (f" +- {s:.2f}" if spread else "")
+
+    rows = []
+    for r in payload["records"]:
+        lat = r["latency"]
+        gain = r.get("last_quarter_gain")
+        conv = "-" if "epochs" not in r else (
+            f"{r['epochs']} ({r['best_epoch']}), {r['train_seconds'] / 60:.0f} min, "
+            + ("-" if gain is None else f"{100 * gain:+.1f} %") + (" plateau" if r.get("plateaued") else "")
+        )  # fmt: skip
+        rows.append([r["candidate"], r["change"], f"{r['temperature']:g}", pm(r, "ade"), pm(r, "fde"),
+                     pm(r, "kde_nll"), pm(r, "miss_rate"), f"{lat['median_ms']:.1f} ({lat['min_ms']:.1f}) ms",
+                     f"{lat['ratio_to_shipped']:.2f}x", conv])  # fmt: skip
+    cols = ["candidate", "what changes", "T", "ADE", "FDE", "KDE-NLL", "miss rate", "latency",
+            "vs shipped", "epochs (best), training wall, last-quarter val gain"]  # fmt: skip
+    return head + format_table(cols, rows, markdown=True) + "\n"
+
+
+def plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
+    """Validation FDE against epochs, one line per candidate (px where the data has a pixel scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    trained = [r for r in records if "val_fde_m" in r]
+    px = all(r.get("val_fde_px") for r in trained)
+    for r in trained:
+        ys = r["val_fde_px"] if px else r["val_fde_m"]
+        ax.plot(range(1, len(ys) + 1), ys, lw=1.2, label=f"{r['candidate']} (test FDE {r['fde']:.1f})")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(f"validation FDE, best of 20 ({'px' if px else 'm'})")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from benchmarks.grid import add_backend_arguments, runner_from_args
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_io_arguments(parser)
+    add_backend_arguments(parser)
+    parser.add_argument("--candidates", nargs="+", choices=sorted(CANDIDATES), default=list(CANDIDATES))
+    parser.add_argument("--epochs", type=int, default=100, help="training epochs per candidate")
+    parser.add_argument("--seeds", type=int, default=3, help="sampling seeds of the test scores")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of each training job")
+    parser.add_argument("--repeats", type=int, default=30, help="interleaved latency rounds")
+    parser.add_argument("--latency-threads", type=int, default=2, help="torch threads while timing")
+    parser.add_argument(
+        "--runs", type=Path, default=None, help="run folders (default: OUT/runs/tradeoff-sdd)"
+    )
+    parser.add_argument("--quick", action="store_true", help="tiny models on the embedded plaza (CI)")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    check_budget_args(parser, args)
+    for flag in ("repeats", "latency_threads"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}")
+    runner = runner_from_args(parser, args)
+    data_root = DataRoot.resolve(args.data_root).config_value
+    if args.quick:
+        dataset, budget = "synthetic", SweepBudget.quick()
+        args.repeats = min(args.repeats, 3)
+    else:
+        if not data_root:
+            parser.error("no data root: pass --data-root or set DILONG_DATA_ROOT (or use --quick)")
+        # the training CLI's validation size, so runs started with `dilong predict train` resume here
+        dataset, budget = "sdd", SweepBudget(epochs=args.epochs, seeds=args.seeds, val_max_windows=512)
+    budget.threads = args.threads
+    runs = (
+        args.runs if args.runs is not None else args.out / "runs"
+    ) / f"{NAME}-{'quick' if args.quick else dataset}"
+    records, failed = run(args.candidates, budget, dataset, data_root, runs, args.repeats,
+                          args.latency_threads, progress=not args.quiet, runner=runner)  # fmt: skip
+    payload = {"benchmark": NAME, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
+               "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
+               "repeats": args.repeats, "latency_threads": args.latency_threads,
+               "plateau_gain": PLATEAU_GAIN, "records": records, "plots": [f"{NAME}.png"],
+               **({"failed_jobs": {j: str(w) for j, w in failed.items()}} if failed else {})}  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot(
+        records,
+        args.out / f"{NAME}.png",
+        f"Di-Long candidates, {dataset} long term: validation FDE while training",
+    )
+    publish(args.out, NAME, payload, markdown(payload))
+    return report_failures(NAME, failed)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
