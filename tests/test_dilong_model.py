@@ -362,6 +362,9 @@ def test_predict_is_reproducible_and_ignores_future_rows() -> None:
     assert net.training  # predict restores the mode
 
 
+NO_GOAL = {"use_waypoint": False, "distillation": "none"}
+
+
 @pytest.mark.parametrize(
     "overrides",
     [
@@ -375,6 +378,11 @@ def test_predict_is_reproducible_and_ignores_future_rows() -> None:
         {"anchor": 0},
         {"kv_heads": 2, "waypoint_expectation": True},
         {"use_semantic_map": False, "use_social": False, "use_waypoint": False, "distillation": "none"},
+        {"goal_coords": True},
+        # the component ablation's goal-free rows: plain, + semantic map, + social tokens
+        {"use_goal": False, "use_semantic_map": False, "use_social": False, **NO_GOAL},
+        {"use_goal": False, "use_social": False, **NO_GOAL},
+        {"use_goal": False, **NO_GOAL},
     ],
 )
 def test_each_ablation_trains_and_predicts(overrides: dict[str, object]) -> None:
@@ -392,6 +400,26 @@ def test_each_ablation_trains_and_predicts(overrides: dict[str, object]) -> None
         assert float(terms["goal_teacher"]) == 0.0 and float(terms["traj_distill"]) == 0.0
     out = net.predict(batch, 4, gen(0))
     assert out.shape == (2, 4, cfg.pred_len, 2) and torch.isfinite(out).all()
+    if not cfg.use_goal:  # nothing to sample: every sample is the one decoded trajectory
+        assert net.student_goal is None and float(terms["goal"]) == 0.0
+        assert torch.equal(out, out[:, :1].expand_as(out))
+        with pytest.raises(ValueError, match="has no goal module"):
+            net.goal_logits(batch["traj"][:, : cfg.obs_len], None)
+
+
+def test_a_goal_free_config_refuses_what_needs_a_goal() -> None:
+    with pytest.raises(ValueError, match=r"use_goal False \(no goal module\) needs distillation 'none'"):
+        DiLongConfig(use_goal=False, use_waypoint=False)
+    with pytest.raises(ValueError, match="use_waypoint False"):
+        DiLongConfig(use_goal=False, distillation="none")
+    with pytest.raises(ValueError, match="goal_coords needs goal channels"):
+        TemporalModule(3, 6, 32, 0, 0, 0, goal_coords=True)
+    plain = TemporalModule(3, 6, 32, 0, 0, 0, d_model=16, n_heads=2)
+    with pytest.raises(ValueError, match="takes no z_hat"):
+        plain.memory(torch.rand(2, 1, 32, 32))
+    with pytest.raises(ValueError, match="needs the number of sequences"):
+        plain.memory(None)
+    assert plain.memory(None, sequences=3).tokens.shape == (3, 1, 16)  # the one null token
 
 
 def test_no_neighbour_slots_and_no_neighbour_keys() -> None:

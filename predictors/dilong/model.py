@@ -114,6 +114,7 @@ class DiLongConfig:
     use_semantic_map: bool = True  # feed M to the goal and temporal modules
     use_social: bool = True  # social tokens from the neighbours
     use_waypoint: bool = True  # condition on the K_f // 2 waypoint besides the goal
+    use_goal: bool = True  # the goal module at all (off: the ablation's goal-free rows, one trajectory)
     goal_coords: bool = False  # the decoder's own tokens also embed the vectors to goal and waypoint
 
     def __post_init__(self) -> None:
@@ -130,6 +131,11 @@ class DiLongConfig:
             )
         if self.distillation not in _DISTILLATIONS:
             raise ValueError(f"distillation must be one of {_DISTILLATIONS}, got {self.distillation!r}")
+        if not self.use_goal and (self.distillation != "none" or self.use_waypoint or self.goal_coords):
+            raise ValueError(
+                "use_goal False (no goal module) needs distillation 'none', use_waypoint False and "
+                f"goal_coords False, got {self.distillation!r}, {self.use_waypoint}, {self.goal_coords}"
+            )
         multiple = 2 ** len(self.unet_encoder)
         if self.grid % multiple or self.grid % self.patch_size:
             raise ValueError(
@@ -178,7 +184,7 @@ class DiLongNet(nn.Module):
         self.template = GaussianTemplate(c.sigma, c.heatmap_radius)
         n_sem = c.n_semantic if c.use_semantic_map else 0
         unet = {"encoder": c.unet_encoder, "decoder": c.unet_decoder, "centre": c.unet_centre}
-        self.student_goal = GoalModule(c.obs_len, c.pred_len, n_sem, **unet)
+        self.student_goal = GoalModule(c.obs_len, c.pred_len, n_sem, **unet) if c.use_goal else None
         self.student_temporal = self._temporal(c.obs_len, c.pred_len)
         teacher_obs, teacher_pred = c.obs_len + c.k_a, c.pred_len - c.k_a
         self.teacher_goal = GoalModule(teacher_obs, teacher_pred, n_sem, **unet) if c.distill_goal else None
@@ -190,7 +196,7 @@ class DiLongNet(nn.Module):
             obs_len,
             pred_len,
             c.grid,
-            goal_channels=2 if c.use_waypoint else 1,
+            goal_channels=(2 if c.use_waypoint else 1) if c.use_goal else 0,
             n_semantic=c.n_semantic if c.use_semantic_map else 0,
             neighbour_len=obs_len if c.use_social else 0,  # a neighbour is seen over the same rows
             d_model=c.d_model,
@@ -268,6 +274,8 @@ class DiLongNet(nn.Module):
 
     def goal_logits(self, obs: torch.Tensor, semantic: torch.Tensor | None) -> torch.Tensor:
         """The student's heatmap logits z^S (B, K_f, G, G) from its K_p observed rows (B, K_p, 2)."""
+        if self.student_goal is None:
+            raise ValueError("this Di-Long has no goal module (use_goal False): it has no goal heatmaps")
         return self.student_goal(self.template.encode(obs, self.config.grid), semantic)
 
     # ----------------------------------------------------------------- training
@@ -282,13 +290,15 @@ class DiLongNet(nn.Module):
             )
         sem = self._semantic(batch)
         zero = traj.new_zeros(())
-        heat = self.template.encode(traj, g)  # (B, K_p + K_f, G, G)
-        u_f = heat[:, k_p:]
+        # (B, K_p + K_f, G, G) heatmaps: the goal modules' inputs and targets, the decoders' z_hat
+        heat = self.template.encode(traj, g) if c.use_goal else None
+        u_f = heat[:, k_p:] if heat is not None else None
 
         # goal modules
-        z_s = self.student_goal(heat[:, :k_p], sem)
-        goal_s = self._bce(z_s, u_f)
-        goal_t = goal_d = zero
+        goal_s = goal_t = goal_d = zero
+        if self.student_goal is not None:
+            z_s = self.student_goal(heat[:, :k_p], sem)
+            goal_s = self._bce(z_s, u_f)
         if self.teacher_goal is not None:
             x_t = heat[:, : k_p + k_a]
             x_ts = torch.cat([heat[:, :k_p], torch.sigmoid(z_s[:, :k_a])], dim=1)
@@ -306,7 +316,10 @@ class DiLongNet(nn.Module):
         wp_s = k_f // 2
         cond_s = [k_f - 1, wp_s] if c.use_waypoint else [k_f - 1]
         fut = self._norm(traj[:, k_p:], origin)
-        mem_s = self.student_temporal.memory(u_f[:, cond_s], sem, nb, nb_mask, fut[:, cond_s])
+        if c.use_goal:
+            mem_s = self.student_temporal.memory(u_f[:, cond_s], sem, nb, nb_mask, fut[:, cond_s])
+        else:
+            mem_s = self.student_temporal.memory(None, sem, nb, nb_mask, sequences=traj.shape[0])
         # v and targets in cells relative to the current position (a shift leaves the loss unchanged)
         v_s = self.student_temporal(self._norm(traj[:, :k_p], origin), fut, mem_s) * self.scale
         fut_cells = fut * self.scale
@@ -359,6 +372,12 @@ class DiLongNet(nn.Module):
         try:
             b, s = obs.shape[0], num_samples
             sem = self._semantic(batch)
+            origin = obs[:, -1]
+            if not c.use_goal:  # nothing to sample: one trajectory per agent, repeated
+                nb, nb_mask = self._social(batch, origin, c.obs_len)
+                memory = self.student_temporal.memory(None, sem, nb, nb_mask, sequences=b)
+                future = self.student_temporal.generate(self._norm(obs, origin), memory) * self.scale
+                return (future + origin[:, None])[:, None].expand(b, s, c.pred_len, 2).clone()
             logits = self.goal_logits(obs, sem)
             goals = sample_goals(
                 logits[:, c.pred_len - 1],
@@ -386,7 +405,6 @@ class DiLongNet(nn.Module):
                 )
             points = goals[:, :, None] if waypoints is None else torch.stack([goals, waypoints], dim=2)
             z_hat = self.template.encode(points, c.grid).flatten(0, 1)  # (B * S, 1 or 2, G, G)
-            origin = obs[:, -1]
             nb, nb_mask = self._social(batch, origin, c.obs_len)
             targets = ((points - origin[:, None, None]) / self.scale).flatten(0, 1)  # (B * S, 1 or 2, 2)
             memory = self.student_temporal.memory(z_hat, sem, nb, nb_mask, targets)

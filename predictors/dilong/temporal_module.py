@@ -259,10 +259,12 @@ class TemporalModule(nn.Module):
             raise ValueError(f"chunk must be at least 1, got {chunk}")
         if grid % patch_size:
             raise ValueError(f"patch_size {patch_size} must divide the grid {grid}")
-        if obs_len < 1 or pred_len < 1 or goal_channels < 1:
+        if obs_len < 1 or pred_len < 1 or goal_channels < 0:
             raise ValueError(
-                f"need obs_len, pred_len, goal_channels >= 1; got {obs_len, pred_len, goal_channels}"
+                f"need obs_len, pred_len >= 1 and goal_channels >= 0; got {obs_len, pred_len, goal_channels}"
             )
+        if goal_coords and not goal_channels:
+            raise ValueError("goal_coords needs goal channels (a goal to embed the vectors to)")
         self.obs_len, self.pred_len, self.grid = obs_len, pred_len, grid
         self.goal_channels, self.n_semantic, self.neighbour_len = goal_channels, n_semantic, neighbour_len
         self.d_model, self.n_heads, self.chunk = d_model, n_heads, chunk
@@ -270,7 +272,9 @@ class TemporalModule(nn.Module):
         self.kv_heads = n_heads if kv_heads is None else kv_heads
         # Proj(Patch(Cat(z_hat, M))) split by linearity into a z_hat part and an M part, so the map
         # part is computed once per agent and shared by all its samples
-        self.patch_goal = nn.Conv2d(goal_channels, d_model, kernel_size=patch_size, stride=patch_size)
+        self.patch_goal = (
+            nn.Conv2d(goal_channels, d_model, kernel_size=patch_size, stride=patch_size) if goal_channels else None
+        )
         self.patch_map = (
             nn.Conv2d(n_semantic, d_model, kernel_size=patch_size, stride=patch_size, bias=False)
             if n_semantic
@@ -287,6 +291,8 @@ class TemporalModule(nn.Module):
             else None
         )
         self.type_emb = nn.Embedding(3, d_model)
+        # the one memory token of a module with neither goal, map nor valid neighbours to attend to
+        self.null_token = nn.Parameter(torch.zeros(1, 1, d_model)) if not (goal_channels or n_semantic) else None
         self.token = nn.Linear(4, d_model)  # (position, displacement from the previous row)
         # future tokens of c > 1 positions: (c positions, c displacements); with c = 1 they are
         # embedded like the observed rows, which keeps one-step checkpoints loadable unchanged
@@ -306,11 +312,12 @@ class TemporalModule(nn.Module):
 
     def memory(
         self,
-        z_hat: torch.Tensor,
+        z_hat: torch.Tensor | None,
         semantic: torch.Tensor | None = None,
         neighbours: torch.Tensor | None = None,
         neighbour_mask: torch.Tensor | None = None,
         targets: torch.Tensor | None = None,
+        sequences: int | None = None,
     ) -> Memory:
         """The memory of N = B * S sequences (S samples per agent, agent-major).
 
@@ -318,9 +325,18 @@ class TemporalModule(nn.Module):
         (B, M, neighbour_len, 2) normalised like the trajectory, ``neighbour_mask`` (B, M,
         neighbour_len) bool (True = valid row; None = all valid). ``targets`` (N, goal_channels, 2):
         the normalised points z_hat encodes, required with ``goal_coords``. Per-agent parts are
-        computed once and repeated over the S samples.
+        computed once and repeated over the S samples. A module without goal channels takes
+        ``z_hat=None`` and builds ``sequences`` (one per agent: no samples to tell apart).
         """
-        n = z_hat.shape[0]
+        if (z_hat is None) != (self.patch_goal is None):
+            need = "no z_hat (it has no goal channels)" if self.patch_goal is None else "z_hat"
+            raise ValueError(f"this temporal module takes {need}")
+        if z_hat is not None:
+            n = z_hat.shape[0]
+        elif sequences is None:
+            raise ValueError("a temporal module without goal channels needs the number of sequences")
+        else:
+            n = sequences
         if self.goal_in is not None:
             expected = (n, self.goal_channels, 2)
             if targets is None or tuple(targets.shape) != expected:
@@ -335,15 +351,20 @@ class TemporalModule(nn.Module):
                 raise ValueError(
                     f"{n} sequences are not a whole number of samples per agent ({extra.shape[0]})"
                 )
-        tokens = self.patch_goal(z_hat).flatten(2).transpose(1, 2)  # (N, P, d)
+        dtype = self.type_emb.weight.dtype
+        tokens = None if z_hat is None else self.patch_goal(z_hat).flatten(2).transpose(1, 2)  # (N, P, d)
         b = n
         if self.patch_map is not None:
             if semantic is None:
                 raise ValueError("this temporal module was built with a semantic map but got none")
             b = semantic.shape[0]
-            per_agent = self.patch_map(semantic.to(tokens.dtype)).flatten(2).transpose(1, 2)
-            tokens = tokens + per_agent.repeat_interleave(n // b, dim=0)
-        tokens = tokens + self.patch_pos + self.type_emb.weight[_TYPE_MAP]
+            per_agent = self.patch_map(semantic.to(dtype)).flatten(2).transpose(1, 2)
+            per_agent = per_agent.repeat_interleave(n // b, dim=0)
+            tokens = per_agent if tokens is None else tokens + per_agent
+        if tokens is None:
+            tokens = self.null_token.expand(n, 1, -1)
+        else:
+            tokens = tokens + self.patch_pos + self.type_emb.weight[_TYPE_MAP]
         if self.social is None or neighbours is None or neighbours.shape[1] == 0:
             return Memory(tokens, targets=targets)
         b, m, k = neighbours.shape[:3]

@@ -62,7 +62,7 @@ RESUMABLE_DIFFERENCES = ("out", "epochs", "threads", "device", "data_root")
 
 #: Fields added to a stored section after its checkpoints shipped, with the value that reproduces
 #: what those checkpoints did (filled in when absent; any other missing field is refused).
-ADDED_FIELDS: dict[str, dict[str, Any]] = {"model_config": {"goal_coords": False}}
+ADDED_FIELDS: dict[str, dict[str, Any]] = {"model_config": {"goal_coords": False, "use_goal": True}}
 
 #: What a run writes into its folder (``--overwrite`` removes these, and only these).
 RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.json", "tensorboard")
