@@ -268,3 +268,69 @@ def score(
         out[key] = float(np.mean(values))
         out[f"{key}_std"] = float(np.std(values))
     return out
+
+
+# --------------------------------------------------------------------------- trained checkpoints
+#: The test scores a Di-Long checkpoint's record keeps (`score_checkpoint`).
+SCORE_KEYS = ("ade", "ade_std", "fde", "fde_std", "kde_nll", "kde_nll_std", "miss_rate", "miss_rate_std",
+              "unit", "n_agents")  # fmt: skip
+#: A run still gaining this much validation FDE in its last quarter of epochs has not plateaued.
+PLATEAU_GAIN = 0.03
+
+
+def calibrated(best: Path, target: Path, budget: SweepBudget, data_root: str | None) -> dict[str, Any]:
+    """Write ``target``: ``best`` with its sampling temperature chosen on its validation windows
+    (`predictors.dilong.calibration`), unless one newer than ``best`` is there; its record."""
+    from predictors.dilong.calibration import calibrate_temperature
+    from predictors.dilong.training import load_checkpoint
+
+    if not target.is_file() or target.stat().st_mtime < best.stat().st_mtime:
+        calibrate_temperature(best, target, seeds=budget.seeds, samples=budget.samples, data_root=data_root,
+                              progress=False)  # fmt: skip
+    return load_checkpoint(target)["calibration"]
+
+
+def score_checkpoint(
+    path: Path,
+    dataset: str,
+    windows: Windows,
+    budget: SweepBudget,
+    data_root: str | None,
+    predictor: Any = None,
+) -> dict[str, Any]:
+    """Test ADE/FDE/KDE-NLL/miss rate (mean and std over sampling seeds) and temperature of one
+    Di-Long checkpoint on ``windows`` (the evaluation's test split of ``dataset``)."""
+    from predictors.dilong.training import load_checkpoint
+    from predictors.evaluation import EvalConfig, evaluate
+
+    cfg = EvalConfig(predictor="dilong", dataset=dataset, seeds=budget.seeds, samples=budget.samples,
+                     checkpoint=str(path), data_root=data_root)  # fmt: skip
+    scores = evaluate(cfg, progress=False, windows=windows, predictor=predictor)
+    temperature = float(load_checkpoint(path)["model_config"]["temperature"])
+    return {"checkpoint": str(path), "temperature": temperature, **{k: scores.get(k) for k in SCORE_KEYS}}
+
+
+def convergence(metrics_csv: Path) -> dict[str, Any]:
+    """Epochs, best epoch, wall seconds and the last quarter's validation gain of a run's CSV."""
+    import csv
+
+    with open(metrics_csv, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise ValueError(f"{metrics_csv} holds no epochs")
+    fde = [float(r["val_fde_m"]) for r in rows]
+    px = [float(r["val_fde_px"]) for r in rows] if "val_fde_px" in rows[0] else None
+    best = min(range(len(fde)), key=fde.__getitem__)
+    tail = max(1, len(fde) // 4)
+    before = min(fde[:-tail]) if len(fde) > tail else float("nan")
+    gain = (before - min(fde[-tail:])) / before if before == before and before > 0 else None
+    return {
+        "epochs": len(rows),
+        "best_epoch": int(rows[best]["epoch"]),
+        "best_val_fde_m": fde[best],
+        "train_seconds": sum(float(r["seconds"]) for r in rows),
+        "last_quarter_gain": gain,
+        "plateaued": gain is not None and gain < PLATEAU_GAIN,
+        "val_fde_m": fde,
+        "val_fde_px": px,
+    }

@@ -29,7 +29,6 @@ plaza for a few seconds (CI); its numbers mean nothing.
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
 import sys
 import time
@@ -38,13 +37,21 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
-from benchmarks.sweeps import SweepBudget, check_budget_args, report_failures, run_jobs, training_job
+from benchmarks.sweeps import (
+    PLATEAU_GAIN,
+    SweepBudget,
+    calibrated,
+    check_budget_args,
+    convergence,
+    report_failures,
+    run_jobs,
+    score_checkpoint,
+    training_job,
+)
 from predictors.data.root import DataRoot
 from predictors.tables import format_table
 
 NAME = "tradeoff"
-#: A candidate still gaining this much validation FDE in its last quarter of epochs has not plateaued.
-PLATEAU_GAIN = 0.03
 LATENCY_AGENTS = 20
 
 
@@ -69,30 +76,6 @@ CANDIDATES: dict[str, Candidate] = {
         {"grid": 64, "meters_per_cell": 1.0},
     ),
 }
-
-
-def convergence(metrics_csv: Path) -> dict[str, Any]:
-    """Epochs, best epoch, wall seconds and the last quarter's validation gain of a run's CSV."""
-    with open(metrics_csv, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        raise ValueError(f"{metrics_csv} holds no epochs")
-    fde = [float(r["val_fde_m"]) for r in rows]
-    px = [float(r["val_fde_px"]) for r in rows] if "val_fde_px" in rows[0] else None
-    best = min(range(len(fde)), key=fde.__getitem__)
-    tail = max(1, len(fde) // 4)
-    before = min(fde[:-tail]) if len(fde) > tail else float("nan")
-    gain = (before - min(fde[-tail:])) / before if before == before and before > 0 else None
-    return {
-        "epochs": len(rows),
-        "best_epoch": int(rows[best]["epoch"]),
-        "best_val_fde_m": fde[best],
-        "train_seconds": sum(float(r["seconds"]) for r in rows),
-        "last_quarter_gain": gain,
-        "plateaued": gain is not None and gain < PLATEAU_GAIN,
-        "val_fde_m": fde,
-        "val_fde_px": px,
-    }
 
 
 def time_interleaved(predictors: dict[str, Any], request: Any, repeats: int, samples: int) -> dict[str, dict]:
@@ -132,10 +115,8 @@ def run(
     import torch
 
     from benchmarks.throughput.latency import latency_request, latency_windows
-    from predictors.dilong.calibration import calibrate_temperature
     from predictors.dilong.serving import DEFAULT_CHECKPOINT
-    from predictors.dilong.training import load_checkpoint
-    from predictors.evaluation import EvalConfig, evaluate, load_eval_windows
+    from predictors.evaluation import EvalConfig, load_eval_windows
     from predictors.registry import make_predictor
 
     train_set = "sdd" if dataset == "sdd" else "synthetic"
@@ -145,28 +126,21 @@ def run(
     torch.set_num_threads(threads)
     checkpoints = {"shipped": Path(DEFAULT_CHECKPOINT)}
     calibrations = {}
-    # the shipped checkpoint is SDD's: its validation windows exist only there (not in --quick)
-    shipped = [("shipped", Path(DEFAULT_CHECKPOINT))] if dataset == "sdd" else []
-    for label, best in shipped + [(n, runs / n / "best.pt") for n in names if f"train:{n}" in grid.results]:
-        folder = runs if label == "shipped" else best.parent
-        target = folder / f"{label}-calibrated.pt" if label == "shipped" else folder / "calibrated.pt"
-        if not target.is_file() or target.stat().st_mtime < best.stat().st_mtime:
-            calibrate_temperature(best, target, seeds=budget.seeds, samples=budget.samples,
-                                  data_root=data_root, progress=False)  # fmt: skip
-        key = "shipped, calibrated" if label == "shipped" else label
-        checkpoints[key] = target
-        calibrations[key] = load_checkpoint(target)["calibration"]
+    if dataset == "sdd":  # the shipped checkpoint is SDD's: its validation windows exist only there
+        target = checkpoints["shipped, calibrated"] = runs / "shipped-calibrated.pt"
+        calibrations["shipped, calibrated"] = calibrated(Path(DEFAULT_CHECKPOINT), target, budget, data_root)
+    for n in names:
+        if f"train:{n}" in grid.results:
+            checkpoints[n] = runs / n / "calibrated.pt"
+            calibrations[n] = calibrated(runs / n / "best.pt", checkpoints[n], budget, data_root)
     windows = load_eval_windows(EvalConfig(dataset=dataset, data_root=data_root))
     predictors = {
         label: make_predictor("dilong", checkpoint=str(path)) for label, path in checkpoints.items()
     }
     records = []
     for label, path in checkpoints.items():
-        cfg = EvalConfig(predictor="dilong", dataset=dataset, seeds=budget.seeds, samples=budget.samples,
-                         checkpoint=str(path), data_root=data_root)  # fmt: skip
-        scores = evaluate(cfg, progress=False, windows=windows, predictor=predictors[label])
-        record = {"candidate": label, "checkpoint": str(path), **{k: scores.get(k) for k in _SCORE_KEYS}}
-        record["temperature"] = float(load_checkpoint(path)["model_config"]["temperature"])
+        record = {"candidate": label, **score_checkpoint(path, dataset, windows, budget, data_root,
+                                                         predictors[label])}  # fmt: skip
         record["calibration"] = calibrations.get(label)
         if label == "shipped":
             record["change"] = "the checkpoint shipped in predictors/dilong/checkpoints (the current preset)"
@@ -187,10 +161,6 @@ def run(
         record["latency"] = {**t, "ratio_to_shipped": t["median_ms"] / base, "scene": scene,
                              "agents": LATENCY_AGENTS, "threads": threads}  # fmt: skip
     return records, grid.failed
-
-
-_SCORE_KEYS = ("ade", "ade_std", "fde", "fde_std", "kde_nll", "kde_nll_std", "miss_rate", "miss_rate_std",
-               "unit", "n_agents")  # fmt: skip
 
 
 def markdown(payload: dict[str, Any]) -> str:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import tradeoff
+from benchmarks import sweeps, tradeoff
 
 
 def _csv(path: Path, fde: list[float]) -> Path:
@@ -18,15 +18,15 @@ def _csv(path: Path, fde: list[float]) -> Path:
 
 
 def test_convergence_compares_the_last_quarter_with_the_best_before(tmp_path: Path) -> None:
-    still = tradeoff.convergence(_csv(tmp_path / "a.csv", [8.0, 6.0, 5.0, 4.8, 4.6, 4.4, 4.0, 3.0]))
+    still = sweeps.convergence(_csv(tmp_path / "a.csv", [8.0, 6.0, 5.0, 4.8, 4.6, 4.4, 4.0, 3.0]))
     assert still["epochs"] == 8 and still["best_epoch"] == 8 and still["best_val_fde_m"] == 3.0
     assert still["last_quarter_gain"] == pytest.approx((4.4 - 3.0) / 4.4) and not still["plateaued"]
     assert still["train_seconds"] == pytest.approx(sum(10.0 + e for e in range(1, 9)))
-    flat = tradeoff.convergence(_csv(tmp_path / "b.csv", [8.0, 5.0, 4.0, 3.0, 3.05, 3.1, 3.02, 3.04]))
+    flat = sweeps.convergence(_csv(tmp_path / "b.csv", [8.0, 5.0, 4.0, 3.0, 3.05, 3.1, 3.02, 3.04]))
     assert flat["best_epoch"] == 4 and flat["plateaued"] and flat["last_quarter_gain"] < 0
     assert flat["val_fde_px"][0] == pytest.approx(240.0)
     with pytest.raises(ValueError, match="holds no epochs"):
-        tradeoff.convergence(_csv(tmp_path / "c.csv", []))
+        sweeps.convergence(_csv(tmp_path / "c.csv", []))
 
 
 def test_quick_run_scores_times_and_draws_every_candidate(tmp_path: Path, cache_dir: Path) -> None:
