@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -345,23 +346,27 @@ def test_importing_the_registry_lists_dilong_without_importing_torch() -> None:
     assert proc.returncode == 0, proc.stderr
 
 
-def test_dilong_factory_builds_the_predictor_and_needs_a_checkpoint(tmp_path) -> None:
-    # the factory imports predictors.dilong.serving when called; without a shipped or given
-    # checkpoint the error says how to get one
+def test_dilong_factory_serves_shipped_checkpoints_by_setting_and_by_name(tmp_path) -> None:
+    # the factory imports predictors.dilong.serving when called
     from predictors.dilong import serving
 
-    if serving.DEFAULT_CHECKPOINT.is_file():
-        p = make_predictor("dilong")
-        assert isinstance(p, serving.DiLongPredictor)
-        assert isinstance(p, Predictor)
-        assert p.name == "dilong"
-        assert (p.needs_context, p.reads_future) == (True, False)
-        assert p.cache_identity is not None and p.cache_identity.startswith("sha256:")
-    else:
-        with pytest.raises(FileNotFoundError, match="dilong predict train"):
-            make_predictor("dilong")
-    with pytest.raises(FileNotFoundError, match="check the path"):
+    p = make_predictor("dilong")
+    assert isinstance(p, serving.DiLongPredictor) and isinstance(p, Predictor)
+    assert p.name == "dilong" and Path(p.checkpoint) == serving.DEFAULT_CHECKPOINT
+    assert (p.needs_context, p.reads_future) == (True, False)
+    assert p.cache_identity is not None and p.cache_identity.startswith("sha256:")
+    names = serving.shipped_checkpoints()
+    assert serving.DEFAULT_CHECKPOINT.stem in names
+    for name in names:  # each shipped file by its bare name
+        assert (
+            Path(make_predictor("dilong", checkpoint=name).checkpoint) == serving.SHIPPED_DIR / f"{name}.pt"
+        )
+    with pytest.raises(
+        FileNotFoundError, match=r"check the path, or name a shipped checkpoint \(.*sdd_long_cpu"
+    ):
         make_predictor("dilong", checkpoint=str(tmp_path / "nope.pt"))
+    with pytest.raises(FileNotFoundError, match="check the path"):
+        make_predictor("dilong", checkpoint="no_such_name")
 
 
 def test_make_predictor_with_setting_and_kwargs() -> None:

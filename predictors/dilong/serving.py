@@ -23,8 +23,30 @@ from predictors.dilong.crops import SceneMaps, crop_batch, to_cells, to_meters
 from predictors.dilong.training import build_model, load_checkpoint
 from predictors.protocol import BasePredictor, Forecast, PredictionRequest, SceneContext
 
+#: Where the shipped checkpoints live; each may be named without folder or ``.pt`` suffix.
+SHIPPED_DIR = Path(__file__).with_name("checkpoints")
 #: The shipped long-term SDD checkpoint (trained with the ``cpu`` preset; see the README).
-DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "sdd_long_cpu.pt"
+DEFAULT_CHECKPOINT = SHIPPED_DIR / "sdd_long_cpu.pt"
+#: The shipped checkpoint a predictor without one is given, by the setting's frames per second
+#: (long term 1 fps, short term 2.5 fps), where one is shipped.
+DEFAULT_BY_FPS = {1.0: DEFAULT_CHECKPOINT, 2.5: SHIPPED_DIR / "sdd_short_cpu.pt"}
+
+
+def shipped_checkpoints() -> list[str]:
+    """Names of the checkpoints shipped with the package (usable as ``checkpoint=NAME``)."""
+    return sorted(p.stem for p in SHIPPED_DIR.glob("*.pt"))
+
+
+def resolve_checkpoint(checkpoint: str | Path | None, fps: float | None = None) -> Path:
+    """The file a ``checkpoint`` argument names: a path, a shipped checkpoint's name, or None
+    for the shipped default of the setting ``fps`` asks for (long term without it)."""
+    if not checkpoint:
+        return DEFAULT_BY_FPS.get(float(fps), DEFAULT_CHECKPOINT) if fps is not None else DEFAULT_CHECKPOINT
+    path = Path(checkpoint)
+    named = SHIPPED_DIR / f"{checkpoint}.pt"
+    if not path.is_file() and path.name == str(checkpoint) and path.suffix == "" and named.is_file():
+        return named
+    return path
 
 
 class DiLongPredictor(BasePredictor):
@@ -50,13 +72,13 @@ class DiLongPredictor(BasePredictor):
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be None or at least 1, got {threads}")
         self.threads = threads
-        path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+        path = resolve_checkpoint(checkpoint, fps)
         if not path.is_file():
             hint = (
-                "no Di-Long checkpoint is shipped with this install yet; train one with "
+                "no Di-Long checkpoint for this setting is shipped with this install; train one with "
                 "`dilong predict train` and pass checkpoint=... (env: predictor_kwargs={'checkpoint': ...})"
                 if not checkpoint
-                else "check the path"
+                else f"check the path, or name a shipped checkpoint ({', '.join(shipped_checkpoints())})"
             )
             raise FileNotFoundError(f"Di-Long checkpoint {path} does not exist: {hint}")
         payload = load_checkpoint(path)
