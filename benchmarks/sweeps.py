@@ -157,10 +157,10 @@ def _check_same_setup(out: Path, wanted: dict[str, Any]) -> None:
     """Refuse to resume (or reuse) a sweep point trained with another setup than ``wanted``."""
     import json
 
-    from predictors.dilong.training import RESUMABLE_DIFFERENCES
+    from predictors.dilong.training import RESUMABLE_DIFFERENCES, effective_settings
 
-    saved = json.loads((out / "config.json").read_text())["train_config"]
-    wanted = json.loads(json.dumps(wanted))  # tuples -> lists, as the saved JSON has them
+    saved = effective_settings(json.loads((out / "config.json").read_text())["train_config"])
+    wanted = effective_settings(wanted)  # what trains, not how a preset or its overrides spell it
     differ = sorted(k for k in set(saved) | set(wanted)
                     if k not in RESUMABLE_DIFFERENCES and saved.get(k) != wanted.get(k))  # fmt: skip
     if differ:

@@ -59,8 +59,23 @@ def test_resume_refuses_another_model(tmp_path: Path, data_root: Path, cache_dir
     train_dilong(_config(tmp_path / "c", data_root, epochs=1), progress=False)
     other = _config(tmp_path / "c", data_root, epochs=2)
     other.model = {**TINY_MODEL, "d_model": 32}
-    with pytest.raises(ValueError, match=r"trained with model .* resume it with its own settings"):
+    with pytest.raises(
+        ValueError, match=r"trained with model .*model d_model 16 \(asked 32\).*its own settings"
+    ):
         train_dilong(other, resume=True, progress=False)
+
+
+def test_effective_settings_compare_what_trains_not_how_it_is_spelled() -> None:
+    from predictors.dilong.training import effective_settings
+
+    def settings(**kw) -> dict:
+        return effective_settings(resolve_config(DiLongTrainConfig(**kw), {}).to_dict())
+
+    plain = settings()
+    assert settings(model={"distillation": "full"}) == plain  # the preset's own value, spelled out
+    assert settings(model={"sigma": 2.0}, crop={"grid": 32}) == plain
+    assert settings(model={"sigma": 1.0})["model"]["sigma"] == 1.0 != plain["model"]["sigma"]
+    assert "preset" not in plain and plain["crop"]["meters_per_cell"] == 2.0
 
 
 def test_served_predictor_round_trip_and_errors(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:

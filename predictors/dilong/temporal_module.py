@@ -272,9 +272,9 @@ class TemporalModule(nn.Module):
         self.kv_heads = n_heads if kv_heads is None else kv_heads
         # Proj(Patch(Cat(z_hat, M))) split by linearity into a z_hat part and an M part, so the map
         # part is computed once per agent and shared by all its samples
-        self.patch_goal = (
-            nn.Conv2d(goal_channels, d_model, kernel_size=patch_size, stride=patch_size) if goal_channels else None
-        )
+        self.patch_goal = None
+        if goal_channels:
+            self.patch_goal = nn.Conv2d(goal_channels, d_model, kernel_size=patch_size, stride=patch_size)
         self.patch_map = (
             nn.Conv2d(n_semantic, d_model, kernel_size=patch_size, stride=patch_size, bias=False)
             if n_semantic
@@ -292,7 +292,8 @@ class TemporalModule(nn.Module):
         )
         self.type_emb = nn.Embedding(3, d_model)
         # the one memory token of a module with neither goal, map nor valid neighbours to attend to
-        self.null_token = nn.Parameter(torch.zeros(1, 1, d_model)) if not (goal_channels or n_semantic) else None
+        empty = not (goal_channels or n_semantic)
+        self.null_token = nn.Parameter(torch.zeros(1, 1, d_model)) if empty else None
         self.token = nn.Linear(4, d_model)  # (position, displacement from the previous row)
         # future tokens of c > 1 positions: (c positions, c displacements); with c = 1 they are
         # embedded like the observed rows, which keeps one-step checkpoints loadable unchanged

@@ -240,6 +240,18 @@ def model_config(config: DiLongTrainConfig, obs_len: int, pred_len: int) -> DiLo
     return DiLongConfig(**values)
 
 
+def effective_settings(train_config: dict[str, Any]) -> dict[str, Any]:
+    """What a stored train config trains, whatever its preset is named or its overrides spelled:
+    the full model (`DiLongConfig`, lengths aside) and crop in place of the preset and override
+    dicts. Two configs that differ only in how they say the same thing compare equal."""
+    fields = {f.name for f in dataclasses.fields(DiLongTrainConfig)}
+    config = DiLongTrainConfig(**{k: v for k, v in train_config.items() if k in fields})
+    out = {k: v for k, v in train_config.items() if k not in ("preset", "model", "crop")}
+    out["model"] = dataclasses.asdict(model_config(config, obs_len=1, pred_len=2))
+    out["crop"] = dataclasses.asdict(crop_spec(config))
+    return _plain(out)
+
+
 def window_config(config: DiLongTrainConfig) -> WindowConfig:
     """The setting's window preset with the config's ``window`` overrides."""
     known = {f.name for f in dataclasses.fields(WindowConfig)}
@@ -781,6 +793,14 @@ def train_dilong(
     return out
 
 
+def _difference(key: str, saved: Any, asked: Any) -> str:
+    """``key saved (asked new)``; for the model and crop sections only the fields that differ."""
+    if isinstance(saved, dict) and isinstance(asked, dict):
+        keys = sorted(k for k in set(saved) | set(asked) if saved.get(k) != asked.get(k))
+        return ", ".join(f"{key} {k} {saved.get(k)!r} (asked {asked.get(k)!r})" for k in keys)
+    return f"{key} {saved!r} (asked {asked!r})"
+
+
 def _plain(value: Any) -> Any:
     """``value`` as JSON has it (tuples as lists), for comparing a saved config with a new one."""
     return json.loads(json.dumps(value))
@@ -816,11 +836,11 @@ def _previous_run(
             raise ValueError(f"--resume: {out / 'config.json'} is not a run's config ({exc})") from None
     else:
         raise FileNotFoundError(f"--resume: no checkpoint at {last} and no run started in {out}")
-    now, saved = _plain(config.to_dict()), _plain(saved)
+    now, saved = effective_settings(config.to_dict()), effective_settings(saved)
     differ = [k for k in sorted(set(saved) | set(now))
               if k not in RESUMABLE_DIFFERENCES and saved.get(k) != now.get(k)]  # fmt: skip
     if differ:
-        details = ", ".join(f"{k} {saved.get(k)!r} (asked {now.get(k)!r})" for k in differ)
+        details = ", ".join(_difference(k, saved.get(k), now.get(k)) for k in differ)
         raise ValueError(
             f"--resume: the run in {out} was trained with {details}; resume it with its own settings "
             f"(only {', '.join(RESUMABLE_DIFFERENCES)} may change) or train into another --out"
