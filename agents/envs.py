@@ -50,6 +50,14 @@ def make_env_config(config: TrainConfig, scenes: list[str]) -> dict[str, Any]:
     }
     defaults = merge_config(DEFAULT_CONFIG, TRAIN_ENV_DEFAULTS)
     env_config = merge_config(merge_config(defaults, config.env_config), owned)
+    if predictor == "dilong" and not env_config["predictor_kwargs"].get("checkpoint"):
+        # pin the shipped default by name: the run's config then still names the weights the
+        # policy learnt on after the package ships another default
+        from predictors.dilong.serving import resolve_checkpoint
+        from predictors.protocol import SETTINGS
+
+        shipped = resolve_checkpoint(None, SETTINGS[env_config["forecast"]["setting"]].fps)
+        env_config["predictor_kwargs"] = {**env_config["predictor_kwargs"], "checkpoint": shipped.stem}
     validate_config(env_config)
     return env_config
 

@@ -86,9 +86,15 @@ def eval_env_config(
     Scenes are those of the episodes; ``forecast="none"`` gives the kinematics observation (no
     predictor); ``checkpoint`` is the Di-Long checkpoint of ``forecast="dilong"``; ``overrides``
     are merged over the defaults; ``trained_policy`` (an SB3 .zip or run folder) adds the
-    observation and action overrides its training run used, so the env matches the model.
+    observation and action overrides its training run used, so the env matches the model, and,
+    for Di-Long forecasts without a ``checkpoint`` given, the checkpoint it trained with.
     """
     from dilong_env.config import DEFAULT_CONFIG, merge_config
+
+    if trained_policy is not None and forecast == "dilong" and not checkpoint:
+        from agents.sb3_policy import trained_forecast_checkpoint
+
+        checkpoint = trained_forecast_checkpoint(trained_policy)
 
     scenes = sorted({e.scene for e in episodes})
     config: dict[str, Any] = {"scene": scenes, "data_root": data_root, "mode": mode}

@@ -116,6 +116,19 @@ def trained_env_overrides(path: str | Path) -> dict[str, Any]:
     return {k: v for k, v in trained.items() if k in (*TRAINED_ENV_SECTIONS, *TRAINED_ENV_KEYS)}
 
 
+def trained_forecast_checkpoint(path: str | Path) -> str | None:
+    """The Di-Long checkpoint (a path or shipped name) a model's run forecast with, if it named one.
+
+    Training pins the shipped default by name (`agents.envs.make_env_config`), so an evaluation
+    keeps showing a policy the forecasts it learnt on after the package's default changes.
+    """
+    run = _run_config(_model_path(path)) or {}
+    trained = run.get("env_config") or {}
+    if trained.get("predictor") != "dilong":
+        return None
+    return (trained.get("predictor_kwargs") or {}).get("checkpoint") or None
+
+
 def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in config.items():

@@ -134,6 +134,17 @@ def _existing(path: Path) -> Path | None:
     return path if path.exists() else None
 
 
+def _trained_checkpoint(out: Path) -> str | None:
+    """The Di-Long checkpoint the run in ``out`` forecast with: the one its env config names, or,
+    for a run from before training pinned it, the shipped default of that time."""
+    from predictors.dilong.serving import FIRST_DEFAULT
+
+    env = json.loads((out / "train_config.json").read_text()).get("env_config") or {}
+    if env.get("predictor") != "dilong":
+        return None
+    return (env.get("predictor_kwargs") or {}).get("checkpoint") or FIRST_DEFAULT
+
+
 def _previous_run(out: Path, config: TrainConfig, resume: bool) -> Checkpoint | None:
     """The checkpoint ``config`` goes on from (None: start afresh), or why it may not train into ``out``."""
     saved_file = out / "train_config.json"
@@ -261,6 +272,11 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
     episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root)
     env_config = make_env_config(config, train_scenes)
     eval_env_config = make_env_config(config, eval_scenes)
+    if previous is not None:  # a resumed run forecasts with the weights it began with
+        pinned = _trained_checkpoint(out)
+        for cfg in (env_config, eval_env_config):
+            if pinned and cfg["predictor"] == "dilong":
+                cfg["predictor_kwargs"] = {**cfg["predictor_kwargs"], "checkpoint": pinned}
     if config.train_episodes is None:
         check_training_scenes(env_config)  # before the folder holds anything of the run
     manifest = write_manifest(out / "eval_episodes.json", episodes, meta=meta)

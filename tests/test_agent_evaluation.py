@@ -146,3 +146,40 @@ def test_run_episodes_reports_reactive_perturbation() -> None:
     records = run_episodes(env, GoalPolicy(), episodes, progress=False)
     assert {"mean_displacement_m", "n_perturbed"} <= set(records[0]["perturbation"])
     assert "perturbation" in aggregate(records, n_boot=50)
+
+
+def test_a_policy_keeps_the_di_long_weights_it_trained_with(tmp_path: Path) -> None:
+    """Training pins the shipped default by name; an evaluation of a trained policy forecasts with
+    the checkpoint its run names (an explicit one wins); runs from before the pin resume with the
+    default of their time."""
+    from agents.envs import make_env_config
+    from agents.evaluation import eval_env_config
+    from agents.train import _trained_checkpoint
+    from agents.train_config import TrainConfig
+    from dilong_env.episodes import Episode
+    from predictors.dilong.serving import DEFAULT_CHECKPOINT, FIRST_DEFAULT
+
+    trained = make_env_config(TrainConfig(forecast="dilong"), ["synthetic:plaza"])
+    assert trained["predictor_kwargs"] == {"checkpoint": DEFAULT_CHECKPOINT.stem}
+    given = TrainConfig(forecast="dilong", env_config={"predictor_kwargs": {"checkpoint": "mine.pt"}})
+    assert make_env_config(given, ["synthetic:plaza"])["predictor_kwargs"] == {"checkpoint": "mine.pt"}
+    assert make_env_config(TrainConfig(forecast="cv"), ["synthetic:plaza"])["predictor_kwargs"] == {}
+
+    shipped = Path("agents/trained/ppo-dilong-plaza")  # trained before the default changed
+    episodes = [Episode("synthetic:plaza-5", 0.0, (0.0, 0.0), (5.0, 0.0), time_limit=30.0)]
+    config = eval_env_config(episodes, "dilong", trained_policy=shipped)
+    assert config["predictor_kwargs"] == {"checkpoint": FIRST_DEFAULT}
+    own = eval_env_config(episodes, "dilong", checkpoint="other.pt", trained_policy=shipped)
+    assert own["predictor_kwargs"] == {"checkpoint": "other.pt"}
+    assert eval_env_config(episodes, "cv", trained_policy=shipped)["predictor_kwargs"] == {}
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train_config.json").write_text(
+        json.dumps({"env_config": {"predictor": "dilong", "predictor_kwargs": {}}})
+    )
+    assert _trained_checkpoint(run) == FIRST_DEFAULT
+    (run / "train_config.json").write_text(
+        json.dumps({"env_config": {"predictor": "cv", "predictor_kwargs": {}}})
+    )
+    assert _trained_checkpoint(run) is None

@@ -25,8 +25,12 @@ from predictors.protocol import BasePredictor, Forecast, PredictionRequest, Scen
 
 #: Where the shipped checkpoints live; each may be named without folder or ``.pt`` suffix.
 SHIPPED_DIR = Path(__file__).with_name("checkpoints")
-#: The shipped long-term SDD checkpoint (trained with the ``cpu`` preset; see the README).
-DEFAULT_CHECKPOINT = SHIPPED_DIR / "sdd_long_cpu.pt"
+#: The shipped long-term SDD checkpoint (trained with the ``cpu`` preset, its sampling temperature
+#: chosen on validation; see the README).
+DEFAULT_CHECKPOINT = SHIPPED_DIR / "sdd_long_cpu_v2.pt"
+#: The default before it (the same weights, Y-Net's temperature 1.8): what every env config and
+#: policy run that named no checkpoint used until training began to pin the default by name.
+FIRST_DEFAULT = "sdd_long_cpu"
 #: The shipped checkpoint a predictor without one is given, by the setting's frames per second
 #: (long term 1 fps, short term 2.5 fps), where one is shipped.
 DEFAULT_BY_FPS = {1.0: DEFAULT_CHECKPOINT, 2.5: SHIPPED_DIR / "sdd_short_cpu.pt"}
