@@ -29,6 +29,7 @@ from typing import Any
 
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
 from benchmarks.sweeps import (
+    SDD_LONG_DATA,
     SweepBudget,
     calibrated,
     check_budget_args,
@@ -212,7 +213,11 @@ def main(argv: list[str] | None = None) -> int:
     base = args.runs if args.runs is not None else args.out / "runs"
     runs = base / f"{NAME}-{'quick' if args.quick else dataset}"
     records, gain, failed = run(budget, dataset, data_root, runs, args.training_seeds, not args.quiet, runner)
+    data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"
+    differs = (f"the paper's ablation is on inD (not redistributable) with 500 epochs at 256 x 256; here "
+               f"{dataset} with the cpu preset, {budget.epochs} epochs a row")  # fmt: skip
     payload = {"benchmark": NAME, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
+               "data": data, "differs_from_paper": differs,
                "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
                "training_seeds": args.training_seeds, "records": records, "distillation_gain": gain,
                "quoted": [{"method": m, "ade": a, "fde": f} for m, a, f in QUOTED], "plots": [f"{NAME}.png"],

@@ -30,6 +30,8 @@ END = "<!-- results:end -->"
 #: Suite order and section titles.
 SECTIONS: dict[str, str] = {
     "predictors": "Forecast accuracy (the paper's Tables I-IV protocol)",
+    "tradeoff": "The CPU preset at convergence",
+    "ablation": "Di-Long's components, one at a time (the paper's Fig. 3)",
     "horizon": "Longer horizons (the paper's Fig. 4)",
     "teacher_length": "The teacher's observation length (the paper's Fig. 5)",
     "navigation": "What a forecast is worth to a navigating robot",

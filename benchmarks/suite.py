@@ -30,7 +30,7 @@ from predictors.data.root import DataRoot
 
 BENCHMARKS: tuple[str, ...] = tuple(SECTIONS)
 #: The benchmarks made of independent jobs, which take --backend / --address / --retries.
-GRIDS: tuple[str, ...] = ("horizon", "teacher_length", "navigation")
+GRIDS: tuple[str, ...] = ("tradeoff", "ablation", "horizon", "teacher_length", "navigation")
 
 
 def run_suite(

@@ -271,6 +271,11 @@ def score(
 
 
 # --------------------------------------------------------------------------- trained checkpoints
+#: What the SDD long-term runs of the trade-off and the ablation train, calibrate and score on.
+SDD_LONG_DATA = (
+    "processed SDD long-term windows (Y-Net split: 1,064 training windows; 56 validation windows of 3 "
+    "videos carved from them, where checkpoints and temperatures are chosen; 330 test windows)"
+)
 #: The test scores a Di-Long checkpoint's record keeps (`score_checkpoint`).
 SCORE_KEYS = ("ade", "ade_std", "fde", "fde_std", "kde_nll", "kde_nll_std", "miss_rate", "miss_rate_std",
               "unit", "n_agents")  # fmt: skip

@@ -2,7 +2,7 @@
 plateau, in one table of test accuracy, training time and forecast latency.
 
 Each candidate (`CANDIDATES`) changes one thing that limits long-term accuracy on a CPU: how the
-decoder learns where the goal is, how blurred the heatmap targets are, the crop's resolution. Each
+decoder learns where the goal is, how blurred the heatmaps are (inputs and targets share them). Each
 trains ``--epochs`` (default 100) with seed 0 on the Y-Net long-term training windows as a grid
 job (`benchmarks.sweeps.training_job`: resumed after a kill, skipped once finished; ``--epochs``
 above a finished run's trains it further), and is then
@@ -39,6 +39,7 @@ from typing import Any
 from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
 from benchmarks.sweeps import (
     PLATEAU_GAIN,
+    SDD_LONG_DATA,
     SweepBudget,
     calibrated,
     check_budget_args,
@@ -65,16 +66,12 @@ class Candidate:
 
 
 CANDIDATES: dict[str, Candidate] = {
-    "cpu-v1": Candidate("32 x 32 cells at 2 m; the decoder sees the goal only as heatmap patches"),
+    "cpu": Candidate(
+        "32 x 32 cells at 2 m, heatmaps of sigma 2 cells (4 m); the goal reaches the decoder as patches"
+    ),
     "cpu-goal": Candidate("+ goal and waypoint coordinates in the decoder's tokens", {"goal_coords": True}),
-    "cpu-goal-s1": Candidate(
-        "+ heatmaps of sigma 1 cell (2 m) instead of 2 cells (4 m)", {"goal_coords": True, "sigma": 1.0}
-    ),
-    "grid64-goal-s1": Candidate(
-        "64 x 64 cells at 1 m, goal coordinates, sigma 1 cell (1 m)",
-        {"goal_coords": True, "sigma": 1.0},
-        {"grid": 64, "meters_per_cell": 1.0},
-    ),
+    "cpu-sigma1": Candidate("heatmaps of sigma 1 cell (2 m): sharper inputs and targets", {"sigma": 1.0}),
+    "cpu-sigma3": Candidate("heatmaps of sigma 3 cells (6 m): wider inputs and targets", {"sigma": 3.0}),
 }
 
 
@@ -251,7 +248,11 @@ def main(argv: list[str] | None = None) -> int:
     ) / f"{NAME}-{'quick' if args.quick else dataset}"
     records, failed = run(args.candidates, budget, dataset, data_root, runs, args.repeats,
                           args.latency_threads, progress=not args.quiet, runner=runner)  # fmt: skip
+    data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"
+    differs = (f"the paper trains 500 epochs at 256 x 256 on a GPU; here {budget.epochs} epochs of the cpu "
+               "preset's variants on 2 CPU cores, one training seed each")  # fmt: skip
     payload = {"benchmark": NAME, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
+               "data": data, "differs_from_paper": differs,
                "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
                "repeats": args.repeats, "latency_threads": args.latency_threads,
                "plateau_gain": PLATEAU_GAIN, "records": records, "plots": [f"{NAME}.png"],

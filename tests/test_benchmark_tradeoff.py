@@ -31,14 +31,14 @@ def test_convergence_compares_the_last_quarter_with_the_best_before(tmp_path: Pa
 
 def test_quick_run_scores_times_and_draws_every_candidate(tmp_path: Path, cache_dir: Path) -> None:
     out = tmp_path / "out"
-    argv = ["--quick", "--quiet", "--out", str(out), "--candidates", "cpu-v1", "cpu-goal", "--repeats", "2"]
+    argv = ["--quick", "--quiet", "--out", str(out), "--candidates", "cpu", "cpu-goal", "--repeats", "2"]
     assert tradeoff.main(argv) == 0
     payload = json.loads((out / "tradeoff.json").read_text())
     records = {r["candidate"]: r for r in payload["records"]}
-    assert list(records) == ["shipped", "cpu-v1", "cpu-goal"]  # the shipped one is calibrated on SDD only
+    assert list(records) == ["shipped", "cpu", "cpu-goal"]  # the shipped one is calibrated on SDD only
     assert records["cpu-goal"]["calibration"]["split"] == "val"
     assert records["shipped"]["latency"]["ratio_to_shipped"] == 1.0
-    for name in ("cpu-v1", "cpu-goal"):
+    for name in ("cpu", "cpu-goal"):
         r = records[name]
         assert r["epochs"] == 1 and r["fde"] > 0 and r["latency"]["repeats"] == 2
         assert r["model"] == tradeoff.CANDIDATES[name].model
