@@ -361,6 +361,9 @@ def test_dilong_factory_serves_shipped_checkpoints_by_setting_and_by_name(tmp_pa
         assert (
             Path(make_predictor("dilong", checkpoint=name).checkpoint) == serving.SHIPPED_DIR / f"{name}.pt"
         )
+    short = make_predictor("dilong", setting=SHORT_TERM)  # the shipped short-term one, by its fps
+    assert Path(short.checkpoint) == serving.DEFAULT_BY_FPS[2.5]
+    assert (short.fps, short.obs_len, short.pred_len) == (2.5, 8, 12)
     with pytest.raises(
         FileNotFoundError, match=r"check the path, or name a shipped checkpoint \(.*sdd_long_cpu"
     ):
