@@ -9,7 +9,7 @@ above a finished run's trains it further), and is then
 
 - calibrated: its sampling temperature chosen on the validation windows
   (`predictors.dilong.calibration`, ``calibrated.pt`` beside ``best.pt``), as the shipped
-  checkpoint is too (the row "shipped, calibrated");
+  default was (the row "shipped before" is its weights before);
 - scored on the long-term test split: best-of-20 ADE/FDE (px), KDE-NLL and miss rate, mean +- std
   over ``--seeds`` sampling seeds of its calibrated best-validation checkpoint;
 - timed: one forecast of 20 pedestrians x 20 samples x 30 s on the test scene with the most
@@ -112,7 +112,8 @@ def run(
     import torch
 
     from benchmarks.throughput.latency import latency_request, latency_windows
-    from predictors.dilong.serving import DEFAULT_CHECKPOINT
+    from predictors.dilong.serving import DEFAULT_CHECKPOINT, FIRST_DEFAULT, SHIPPED_DIR
+    from predictors.dilong.training import load_checkpoint
     from predictors.evaluation import EvalConfig, load_eval_windows
     from predictors.registry import make_predictor
 
@@ -122,10 +123,10 @@ def run(
     grid = run_jobs(jobs, runs, runner, progress, "trade-off trainings")
     torch.set_num_threads(threads)
     checkpoints = {"shipped": Path(DEFAULT_CHECKPOINT)}
-    calibrations = {}
-    if dataset == "sdd":  # the shipped checkpoint is SDD's: its validation windows exist only there
-        target = checkpoints["shipped, calibrated"] = runs / "shipped-calibrated.pt"
-        calibrations["shipped, calibrated"] = calibrated(Path(DEFAULT_CHECKPOINT), target, budget, data_root)
+    calibrations = {"shipped": load_checkpoint(DEFAULT_CHECKPOINT).get("calibration")}
+    before = SHIPPED_DIR / f"{FIRST_DEFAULT}.pt"
+    if dataset == "sdd" and before.is_file():  # the shipped weights before their temperature was chosen
+        checkpoints["shipped before"] = before
     for n in names:
         if f"train:{n}" in grid.results:
             checkpoints[n] = runs / n / "calibrated.pt"
@@ -140,9 +141,9 @@ def run(
                                                          predictors[label])}  # fmt: skip
         record["calibration"] = calibrations.get(label)
         if label == "shipped":
-            record["change"] = "the checkpoint shipped in predictors/dilong/checkpoints (the current preset)"
-        elif label == "shipped, calibrated":
-            record["change"] = "the same weights, sampling temperature chosen on validation"
+            record["change"] = f"the default shipped checkpoint ({DEFAULT_CHECKPOINT.stem})"
+        elif label == "shipped before":
+            record["change"] = f"{FIRST_DEFAULT}: the same weights at Y-Net's temperature, before calibration"
         else:
             c = CANDIDATES[label]
             record.update({"change": c.change, "model": c.model, "crop": c.crop})
