@@ -374,9 +374,10 @@ def row_job(
 
     dilong = None
     if row.forecast == "dilong":
-        from predictors.dilong.serving import DEFAULT_CHECKPOINT
+        from predictors.dilong.serving import resolve_checkpoint
 
-        dilong = row.checkpoint or checkpoint or DEFAULT_CHECKPOINT
+        # a shipped checkpoint's name (what trained runs record) keys on its file's bytes too
+        dilong = resolve_checkpoint(row.checkpoint or checkpoint)
     files = {"manifest": fingerprint(resolve_manifest(manifest)), "policy": fingerprint(row.path),
              "checkpoint": fingerprint(dilong)}  # fmt: skip
     config = {"row": row.to_dict(), "manifest": manifest, "max_episodes": max_episodes,

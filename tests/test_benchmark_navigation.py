@@ -176,3 +176,17 @@ def test_trainings_run_as_grid_jobs_then_as_rows(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as refused:  # argparse's parser.error: one line, exit status 2
         navigation.main(["--quick", "--quiet", "--out", str(tmp_path), "--train", "bogus"])
     assert refused.value.code == 2
+
+
+def test_a_row_naming_a_shipped_checkpoint_keys_its_job_on_that_file() -> None:
+    """Trained runs record the shipped checkpoint by name: the job key must hash its bytes."""
+    from benchmarks.grid.jobs import fingerprint
+    from predictors.dilong.serving import DEFAULT_CHECKPOINT, SHIPPED_DIR
+
+    row = navigation.Row("PPO", "ppo", "dilong", checkpoint="sdd_long_cpu")
+    job = navigation.row_job("r", row, "plaza-5", 1, None, 0, "replay", None, "path")
+    assert job.config["files"]["checkpoint"] == fingerprint(SHIPPED_DIR / "sdd_long_cpu.pt")
+    plain = navigation.row_job("r", navigation.Row("goal", "goal", "dilong"), "plaza-5", 1, None, 0,
+                               "replay", None, "path")  # fmt: skip
+    assert plain.config["files"]["checkpoint"] == fingerprint(DEFAULT_CHECKPOINT)
+    assert fingerprint(SHIPPED_DIR / "sdd_long_cpu.pt") != fingerprint(DEFAULT_CHECKPOINT)
