@@ -77,12 +77,14 @@ def paired_gain(without: list[float], with_: list[float]) -> dict[str, Any]:
 
 def jobs(budget: SweepBudget, dataset: str, data_root: str | None, runs: Path, seeds: int) -> list[Any]:
     """One training job per (row, training seed): every row at seed 0, ``goal`` and ``full`` at all."""
-    planned = []
-    for key, _, model in ROWS:
-        for seed in range(seeds if key in ("goal", "full") else 1):
-            planned.append(training_job(f"train:{key}-s{seed}", runs / f"{key}-s{seed}", dataset, budget,
-                                        data_root, model=model, seed=seed))  # fmt: skip
-    return planned
+    return [training_job(f"train:{key}-s{seed}", runs / f"{key}-s{seed}", dataset, budget, data_root,
+                         model=model, seed=seed) for key, _, model, seed in _points(seeds)]  # fmt: skip
+
+
+def _points(seeds: int) -> list[tuple[str, str, dict[str, Any], int]]:
+    """(key, label, overrides, training seed) of every run, in `ROWS` order."""
+    return [(key, label, model, seed) for key, label, model in ROWS
+            for seed in range(seeds if key in ("goal", "full") else 1)]  # fmt: skip
 
 
 def run(
@@ -101,22 +103,19 @@ def run(
     grid = run_jobs(planned, runs, runner, progress, "ablation trainings")
     windows = load_eval_windows(EvalConfig(dataset=dataset, data_root=data_root))
     records = []
-    for key, label, model in ROWS:
-        for seed in range(seeds if key in ("goal", "full") else 1):
-            run_dir = runs / f"{key}-s{seed}"
-            if f"train:{key}-s{seed}" not in grid.results:
-                continue
-            best = run_dir / "best.pt"
-            path, calibration = best, None
-            if model.get("use_goal", True):  # a goal-free model draws nothing a temperature could shape
-                path = run_dir / "calibrated.pt"
-                calibration = calibrated(best, path, budget, data_root)
-            record = {"row": key, "label": label, "seed": seed, "model": model, "calibration": calibration,
-                      **score_checkpoint(path, dataset, windows, budget, data_root)}  # fmt: skip
-            record.update(
-                {k: v for k, v in convergence(run_dir / "metrics.csv").items() if k != "val_fde_px"}
-            )
-            records.append(record)
+    for key, label, model, seed in _points(seeds):
+        run_dir = runs / f"{key}-s{seed}"
+        if f"train:{key}-s{seed}" not in grid.results:
+            continue
+        best = run_dir / "best.pt"
+        path, calibration = best, None
+        if model.get("use_goal", True):  # a goal-free model draws nothing a temperature could shape
+            path = run_dir / "calibrated.pt"
+            calibration = calibrated(best, path, budget, data_root)
+        record = {"row": key, "label": label, "seed": seed, "model": model, "calibration": calibration,
+                  **score_checkpoint(path, dataset, windows, budget, data_root)}  # fmt: skip
+        record.update({k: v for k, v in convergence(run_dir / "metrics.csv").items() if k != "val_fde_px"})
+        records.append(record)
     by = {(r["row"], r["seed"]): r["fde"] for r in records}
     both = [s for s in range(seeds) if ("goal", s) in by and ("full", s) in by]
     gain = None

@@ -14,7 +14,6 @@ every T tried; the weights are unchanged.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -24,12 +23,12 @@ from tqdm.auto import tqdm
 from predictors.data.root import DataRoot, DataRootLike
 from predictors.dilong.dataset import WindowDataset
 from predictors.dilong.training import (
-    DiLongTrainConfig,
     build_model,
     load_checkpoint,
     load_split,
     save_checkpoint,
     scene_maps,
+    stored_train_config,
     validate,
 )
 
@@ -60,8 +59,7 @@ def calibrate_temperature(
         raise ValueError(f"--out {out} is the checkpoint itself: write the calibrated copy elsewhere")
     payload = load_checkpoint(checkpoint)
     net, spec, stored = build_model(payload, checkpoint)
-    fields = {f.name for f in dataclasses.fields(DiLongTrainConfig)}
-    config = DiLongTrainConfig(**{k: v for k, v in stored.items() if k in fields})
+    config = stored_train_config(stored)
     root = DataRoot.resolve(data_root)
     val = load_split(config, "val", root)
     if len(val) == 0:

@@ -240,12 +240,17 @@ def model_config(config: DiLongTrainConfig, obs_len: int, pred_len: int) -> DiLo
     return DiLongConfig(**values)
 
 
+def stored_train_config(train_config: dict[str, Any]) -> DiLongTrainConfig:
+    """The `DiLongTrainConfig` of a stored train config dict (keys it does not know left out)."""
+    fields = {f.name for f in dataclasses.fields(DiLongTrainConfig)}
+    return DiLongTrainConfig(**{k: v for k, v in train_config.items() if k in fields})
+
+
 def effective_settings(train_config: dict[str, Any]) -> dict[str, Any]:
     """What a stored train config trains, whatever its preset is named or its overrides spelled:
     the full model (`DiLongConfig`, lengths aside) and crop in place of the preset and override
     dicts. Two configs that differ only in how they say the same thing compare equal."""
-    fields = {f.name for f in dataclasses.fields(DiLongTrainConfig)}
-    config = DiLongTrainConfig(**{k: v for k, v in train_config.items() if k in fields})
+    config = stored_train_config(train_config)
     out = {k: v for k, v in train_config.items() if k not in ("preset", "model", "crop")}
     out["model"] = dataclasses.asdict(model_config(config, obs_len=1, pred_len=2))
     out["crop"] = dataclasses.asdict(crop_spec(config))
@@ -484,11 +489,15 @@ def _check_section(payload: dict[str, Any], section: str, cls: type, where: str)
         raise ValueError(
             f"{where}: {section} has unknown field(s) {_shown(unknown, 120)} (written by another version?)"
         )
-    added = ADDED_FIELDS.get(section, {})
-    missing = [k for k in known if k not in cfg and k not in added]
+    missing = [k for k in known if k not in cfg and k not in ADDED_FIELDS.get(section, {})]
     if missing:
         raise ValueError(f"{where}: {section} lacks field(s) {missing} (written by another version?)")
-    return {**{k: v for k, v in added.items() if k not in cfg}, **cfg}
+    return _with_added(section, cfg)
+
+
+def _with_added(section: str, cfg: dict[str, Any]) -> dict[str, Any]:
+    """A stored section with the `ADDED_FIELDS` it predates filled in (their old behaviour)."""
+    return {**ADDED_FIELDS.get(section, {}), **cfg}
 
 
 def _check_number(
@@ -697,7 +706,7 @@ def train_dilong(
     history: list[dict[str, Any]] = []
     if previous is not None:
         for key in ("model_config", "crop", "train_windows", "val_windows", "val_scenes", "fps"):
-            before = {**ADDED_FIELDS.get(key, {}), **previous[key]} if key in ADDED_FIELDS else previous[key]
+            before = _with_added(key, previous[key]) if key in ADDED_FIELDS else previous[key]
             if _plain(before) != _plain(meta[key]):
                 raise ValueError(
                     f"--resume: {last} was trained with another {key} ({_plain(before)}, now "
