@@ -62,6 +62,16 @@ def make_env_config(config: TrainConfig, scenes: list[str]) -> dict[str, Any]:
     return env_config
 
 
+def forecast_checkpoint(env_config: dict[str, Any]) -> str | None:
+    """The Di-Long checkpoint a run's env config forecast with (None without Di-Long forecasts):
+    the one it names, or, for a run from before training pinned it, the shipped default of then."""
+    from predictors.dilong.serving import FIRST_DEFAULT
+
+    if env_config.get("predictor") != "dilong":
+        return None
+    return (env_config.get("predictor_kwargs") or {}).get("checkpoint") or FIRST_DEFAULT
+
+
 def _episode_env(env_config: dict[str, Any]) -> gym.Env:
     """The env of ``env_config`` without forecasts, to sample or check episodes with: the predictor
     does not affect where episodes start, so no forecasts are built."""

@@ -117,16 +117,16 @@ def trained_env_overrides(path: str | Path) -> dict[str, Any]:
 
 
 def trained_forecast_checkpoint(path: str | Path) -> str | None:
-    """The Di-Long checkpoint (a path or shipped name) a model's run forecast with, if it named one.
+    """The Di-Long checkpoint (a path or shipped name) a model's run forecast with
+    (`agents.envs.forecast_checkpoint`); None if it had no Di-Long forecasts or recorded no env.
 
     Training pins the shipped default by name (`agents.envs.make_env_config`), so an evaluation
     keeps showing a policy the forecasts it learnt on after the package's default changes.
     """
+    from agents.envs import forecast_checkpoint
+
     run = _run_config(_model_path(path)) or {}
-    trained = run.get("env_config") or {}
-    if trained.get("predictor") != "dilong":
-        return None
-    return (trained.get("predictor_kwargs") or {}).get("checkpoint") or None
+    return forecast_checkpoint(run.get("env_config") or {})
 
 
 def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -71,6 +71,7 @@ from agents.envs import (
     build_vec_env,
     check_training_scenes,
     default_eval_scenes,
+    forecast_checkpoint,
     generate_eval_episodes,
     make_env_config,
 )
@@ -132,17 +133,6 @@ def latest_checkpoint(out: str | Path) -> Checkpoint | None:
 
 def _existing(path: Path) -> Path | None:
     return path if path.exists() else None
-
-
-def _trained_checkpoint(out: Path) -> str | None:
-    """The Di-Long checkpoint the run in ``out`` forecast with: the one its env config names, or,
-    for a run from before training pinned it, the shipped default of that time."""
-    from predictors.dilong.serving import FIRST_DEFAULT
-
-    env = json.loads((out / "train_config.json").read_text()).get("env_config") or {}
-    if env.get("predictor") != "dilong":
-        return None
-    return (env.get("predictor_kwargs") or {}).get("checkpoint") or FIRST_DEFAULT
 
 
 def _previous_run(out: Path, config: TrainConfig, resume: bool) -> Checkpoint | None:
@@ -273,7 +263,9 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
     env_config = make_env_config(config, train_scenes)
     eval_env_config = make_env_config(config, eval_scenes)
     if previous is not None:  # a resumed run forecasts with the weights it began with
-        pinned = _trained_checkpoint(out)
+        pinned = forecast_checkpoint(
+            json.loads((out / "train_config.json").read_text()).get("env_config") or {}
+        )
         for cfg in (env_config, eval_env_config):
             if pinned and cfg["predictor"] == "dilong":
                 cfg["predictor_kwargs"] = {**cfg["predictor_kwargs"], "checkpoint": pinned}

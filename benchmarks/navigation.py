@@ -88,7 +88,7 @@ class Row:
     path: str | None = None  # trained model .zip / run folder
     algo: str | None = None  # trained: ppo / sac
     total_steps: int | None = None  # trained: its training budget
-    checkpoint: str | None = None  # trained with dilong: the checkpoint its run used, if it named one
+    checkpoint: str | None = None  # trained with dilong: the checkpoint its run forecast with
     residual: str | None = None  # trained as a residual on this planner (agents.residual)
     guidance: str | None = None  # trained: the env guidance it saw, the only one it runs under
     seed: int | None = None  # trained by --train: its training seed (deltas pair the same seed)
@@ -108,7 +108,7 @@ def planner_rows(quick: bool) -> list[Row]:
 
 def trained_row(label: str, path: str) -> Row:
     """A row for a trained SB3 model; its forecast is the one of its training run."""
-    from agents.sb3_policy import trained_run_config
+    from agents.sb3_policy import trained_forecast_checkpoint, trained_run_config
     from agents.train_config import FORECASTS
 
     run = trained_run_config(path)  # FileNotFoundError when absent
@@ -119,7 +119,7 @@ def trained_row(label: str, path: str) -> Row:
         )
     if run["forecast"] not in FORECASTS:
         raise ValueError(f"{path}: unknown forecast {run['forecast']!r} in its run config")
-    checkpoint = (run.get("env_config") or {}).get("predictor_kwargs", {}).get("checkpoint")
+    checkpoint = trained_forecast_checkpoint(path)  # the Di-Long weights it trained with, if any
     return Row(
         label, label, run["forecast"], str(path), run.get("algo"), run.get("total_steps"), checkpoint,
         run.get("residual"), (run.get("env_config") or {}).get("guidance", {}).get("type", "direct"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -150,11 +151,10 @@ def test_run_episodes_reports_reactive_perturbation() -> None:
 
 def test_a_policy_keeps_the_di_long_weights_it_trained_with(tmp_path: Path) -> None:
     """Training pins the shipped default by name; an evaluation of a trained policy forecasts with
-    the checkpoint its run names (an explicit one wins); runs from before the pin resume with the
-    default of their time."""
-    from agents.envs import make_env_config
+    the checkpoint its run names (an explicit one wins); runs from before the pin resume and are
+    evaluated with the default of their time."""
+    from agents.envs import forecast_checkpoint, make_env_config
     from agents.evaluation import eval_env_config
-    from agents.train import _trained_checkpoint
     from agents.train_config import TrainConfig
     from dilong_env.episodes import Episode
     from predictors.dilong.serving import DEFAULT_CHECKPOINT, FIRST_DEFAULT
@@ -173,13 +173,15 @@ def test_a_policy_keeps_the_di_long_weights_it_trained_with(tmp_path: Path) -> N
     assert own["predictor_kwargs"] == {"checkpoint": "other.pt"}
     assert eval_env_config(episodes, "cv", trained_policy=shipped)["predictor_kwargs"] == {}
 
-    run = tmp_path / "run"
-    run.mkdir()
-    (run / "train_config.json").write_text(
-        json.dumps({"env_config": {"predictor": "dilong", "predictor_kwargs": {}}})
-    )
-    assert _trained_checkpoint(run) == FIRST_DEFAULT
-    (run / "train_config.json").write_text(
-        json.dumps({"env_config": {"predictor": "cv", "predictor_kwargs": {}}})
-    )
-    assert _trained_checkpoint(run) is None
+    # a run from before training pinned the checkpoint names none: it forecast with the default of then
+    old = tmp_path / "old-run"
+    shutil.copytree(shipped, old)
+    saved = json.loads((old / "train_config.json").read_text())
+    saved["env_config"]["predictor_kwargs"] = {}
+    (old / "train_config.json").write_text(json.dumps(saved))
+    assert eval_env_config(episodes, "dilong", trained_policy=old)["predictor_kwargs"] == {
+        "checkpoint": FIRST_DEFAULT
+    }
+    assert forecast_checkpoint({"predictor": "dilong", "predictor_kwargs": {}}) == FIRST_DEFAULT
+    assert forecast_checkpoint({"predictor": "dilong", "predictor_kwargs": {"checkpoint": "a.pt"}}) == "a.pt"
+    assert forecast_checkpoint({"predictor": "cv", "predictor_kwargs": {}}) is None
