@@ -11,6 +11,8 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
        (per sample, H*2 -> forecast_dim), then   /
        summed over S with forecast_weights -----/
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
+    (forecast_zero_init=True: the trajectory MLP's last layer is linear and starts at zero, so an
+     untrained policy ignores the forecast: see `_mlp`)
     (forecast_conflict=True: each agent's row also carries `CONFLICT_DIM` numbers of where its
      forecast samples pass the robot if the robot keeps its velocity: see `_conflict`)
     (joint=True: each agent's row also carries the robot state, relative velocity, distance and
@@ -64,10 +66,16 @@ FORECAST_KEYS = ("forecast", "forecast_weights")
 OBSTACLE_KEY = "obstacles"
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
+def _mlp(sizes: list[int], zero_out: bool = False) -> nn.Sequential:
+    """Linear + ReLU layers; ``zero_out``: the last layer linear and initialised to output zeros."""
     layers: list[nn.Module] = []
     for a, b in itertools.pairwise(sizes):
         layers += [nn.Linear(a, b), nn.ReLU()]
+    if zero_out:
+        # no ReLU after a zero layer: its gradient at 0 is 0, so the layer would never grow
+        layers.pop()
+        nn.init.zeros_(layers[-1].weight)
+        nn.init.zeros_(layers[-1].bias)
     return nn.Sequential(*layers)
 
 
@@ -124,6 +132,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         forecast_conflict: bool = False,
         forecast_dt: float = 1.0,
         conflict_horizon_s: float = 8.0,
+        forecast_zero_init: bool = False,
     ):
         super().__init__(observation_space, features_dim)
         shapes = infer_crowd_shapes(observation_space, n_agents)
@@ -147,7 +156,11 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         agent_in = self.agent_width + (JOINT_DIM if self.joint else 0)
         if self.has_forecast:
             # each sample as (offset from robot, displacement from the agent's current position)
-            self.forecast_net = _mlp([self.horizon * 4, forecast_dim, forecast_dim])
+            # forecast_zero_init: the summary starts at zero, so the policy starts as the forecast-free
+            # one and the forecast enters only as far as its gradient says it helps (random
+            # features of S x H x 4 inputs otherwise swamp the agent encoder's input at first)
+            sizes = [self.horizon * 4, forecast_dim, forecast_dim]
+            self.forecast_net = _mlp(sizes, zero_out=forecast_zero_init)
             agent_in += forecast_dim + (CONFLICT_DIM if self.forecast_conflict else 0)
         self.agent_net = _mlp([agent_in, agent_dim, agent_dim])
         self.rays = shapes["rays"]

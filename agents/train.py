@@ -176,6 +176,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "obstacle_dim": config.obstacle_dim,
             "joint": config.joint_features,
             "forecast_conflict": config.forecast_conflict,
+            "forecast_zero_init": config.forecast_zero_init,
             "forecast_dt": SETTINGS[_forecast_setting(config)].dt,
         },
         "net_arch": list(config.net_arch),

@@ -71,6 +71,9 @@ class TrainConfig:
     # each agent's forecast samples also compressed to where they pass a robot that keeps its
     # velocity (agents.features CONFLICT_DIM: closest approach, its time and side, the share within 1 m)
     forecast_conflict: bool = False
+    # the forecast encoder's last layer linear and zero at the start, so the policy begins as the
+    # forecast-free one (agents.features `_mlp`); off: the encoder of the runs before this switch
+    forecast_zero_init: bool = False
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
     # PPO: one features extractor for the policy and the value function (SB3's default), or one
     # each, so the value loss (collisions are hard to predict) does not reshape the policy's features

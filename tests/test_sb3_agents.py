@@ -115,6 +115,29 @@ def test_extractor_ignores_padding_and_handles_no_agents(conflict: bool) -> None
     assert all(th.isfinite(p.grad).all() for p in ext.parameters() if p.grad is not None)
 
 
+def test_zero_initialised_forecast_encoder_starts_blind_to_the_forecast_and_then_learns_it() -> None:
+    th.manual_seed(0)
+    n = 4
+    space = _space(n, 3, 6)
+    ext = CrowdFeaturesExtractor(space, features_dim=8, forecast_zero_init=True)
+    obs = _batch(space, [4, 2])
+    moved = dict(obs, forecast=obs["forecast"] + 3.0)
+    assert th.equal(ext(obs), ext(moved))  # an untrained policy ignores the forecast
+    # ... but its last layer gets a gradient (a ReLU after a zero layer would block it), and after
+    # one step the features depend on the forecast
+    loss = (ext(obs) - th.randn(2, 8, generator=th.Generator().manual_seed(2))).pow(2).sum()
+    loss.backward()
+    last = ext.forecast_net[-1]
+    assert isinstance(last, th.nn.Linear) and last.weight.grad.abs().sum() > 0
+    with th.no_grad():
+        for p in ext.parameters():
+            if p.grad is not None:
+                p -= 0.1 * p.grad
+    assert not th.allclose(ext(obs), ext(moved))
+    # the default encoder is the one models trained before the switch have (ReLU last)
+    assert isinstance(CrowdFeaturesExtractor(space, features_dim=8).forecast_net[-1], th.nn.ReLU)
+
+
 def test_forecast_conflict_features_say_where_a_forecast_crosses_the_robots_way() -> None:
     # the robot drives +x at 1.5 m/s; a standing pedestrian 6 m ahead, 2 m to the side is forecast
     # (sample 0, weight 0.75) to walk across the robot's way, reaching (6, 0) at t = 4 s, where the
