@@ -23,7 +23,7 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
     [r, mean, max, n_agents / N, o] -> Linear + ReLU -> features (B, features_dim)
 
 Mean and max pooling make the output invariant to the order of the agents; padded agents
-(``agents_mask`` 0) are excluded with ``torch.where`` rather than multiplied by zero, so even
+(``agents_mask`` 0) are replaced (``masked_fill``, ``torch.where``) rather than multiplied by zero, so even
 non-finite values in padded rows cannot leak in. With no agent at all both pools are zero (no
 NaN) and the count feature tells the policy the scene is empty. Positions (goal offset, goal
 distance, agent offsets, forecast offsets) are divided by ``distance_scale`` metres to keep the
@@ -235,6 +235,25 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         # order: mean closest, mean time, mean miss (2), nearest sample's closest, share within radius
         return th.cat([mean[..., :4], near.min(dim=-1).values[..., None], mean[..., 4:]], dim=-1)
 
+    def _trajectory_features(self, fc: th.Tensor, offsets: th.Tensor) -> th.Tensor:
+        """``forecast_net`` of each sample as (offset from robot, displacement from the agent) per step.
+
+        ``fc`` (B, N, S, H, 2) in metres, ``offsets`` (B, N, 2) over ``distance_scale``; the network
+        sees both over ``distance_scale``. The first layer is applied without building that
+        (B, N, S, H, 4) input: it is linear, so W [fc_k, fc_k - o] summed over steps k is
+        (W_fc + W_disp) fc - (sum_k W_disp,k) o, and the scale folds into the small weight. The
+        same parameters and outputs (to rounding) as the concatenated form, at half the first
+        layer's work and none of the copies: in PPO's update this layer and its backward dominated.
+        """
+        batch, n, s, h, _ = fc.shape
+        first = self.forecast_net[0]
+        w = first.weight.view(-1, h, 4)  # (F, H, [fc x, fc y, disp x, disp y])
+        w_fc = (w[..., :2] + w[..., 2:]).reshape(-1, h * 2) / self.distance_scale
+        w_offset = w[..., 2:].sum(dim=1)  # (F, 2)
+        x = fc.reshape(batch, n, s, h * 2) @ w_fc.T + first.bias
+        x = x - (offsets @ w_offset.T)[:, :, None, :]
+        return self.forecast_net[1:](x)
+
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Features (B, features_dim) of a batch of flat observations."""
         n, scale = self.n_agents, self.distance_scale
@@ -251,15 +270,13 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         if self.has_forecast:
             s, h = self.samples, self.horizon
             fc = observations["forecast"].float().reshape(batch, n, s, h, 2)
-            fc = th.where(mask[:, :, None, None, None], fc, th.zeros_like(fc)) / scale
-            displacement = fc - offsets[:, :, None, None, :]
-            traj = th.cat([fc, displacement], dim=-1).reshape(batch, n, s, h * 4)
+            fc = fc.masked_fill(~mask[:, :, None, None, None], 0.0)  # metres; one pass over the largest key
             weights = observations["forecast_weights"].float().reshape(batch, n, s)
-            weights = th.where(mask[..., None], weights, th.zeros_like(weights))
-            summary = (self.forecast_net(traj) * weights[..., None]).sum(dim=2)
+            weights = weights.masked_fill(~mask[..., None], 0.0)
+            summary = (self._trajectory_features(fc, offsets) * weights[..., None]).sum(dim=2)
             parts.append(summary)
             if self.forecast_conflict:
-                parts.append(self._conflict(robot, fc * scale, weights))
+                parts.append(self._conflict(robot, fc, weights))
         if self.joint:
             parts.append(self._joint(robot, agents, offsets))
         per_agent = th.cat(parts, dim=-1)

@@ -115,6 +115,21 @@ def test_extractor_ignores_padding_and_handles_no_agents(conflict: bool) -> None
     assert all(th.isfinite(p.grad).all() for p in ext.parameters() if p.grad is not None)
 
 
+@pytest.mark.parametrize("zero_init", [False, True])
+def test_fused_trajectory_features_equal_the_encoder_on_offsets_and_displacements(zero_init: bool) -> None:
+    # the fused first layer must compute what forecast_net computes on [fc, fc - offset] per step,
+    # the input models trained before the fusion were fitted on
+    th.manual_seed(3)
+    ext = CrowdFeaturesExtractor(_space(5, 3, 7), features_dim=8, forecast_zero_init=zero_init)
+    if zero_init:  # give the zero layer weights, or both sides are trivially zero
+        th.nn.init.normal_(ext.forecast_net[-1].weight)
+    fc = th.randn(4, 5, 3, 7, 2) * 20  # metres
+    offsets = th.randn(4, 5, 2)  # over distance_scale, as the encoder sees them
+    scaled = fc / ext.distance_scale
+    concatenated = th.cat([scaled, scaled - offsets[:, :, None, None, :]], dim=-1).reshape(4, 5, 3, 28)
+    assert th.allclose(ext._trajectory_features(fc, offsets), ext.forecast_net(concatenated), atol=1e-5)
+
+
 def test_zero_initialised_forecast_encoder_starts_blind_to_the_forecast_and_then_learns_it() -> None:
     th.manual_seed(0)
     n = 4
