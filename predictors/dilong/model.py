@@ -368,7 +368,8 @@ class DiLongNet(nn.Module):
         if num_samples < 1:
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
         was_training = self.training
-        self.eval()
+        if was_training:  # eval() walks every submodule: ~6 % of an online forecast in the env
+            self.eval()
         try:
             b, s = obs.shape[0], num_samples
             sem = self._semantic(batch)
@@ -412,4 +413,5 @@ class DiLongNet(nn.Module):
             future = self.student_temporal.generate(obs_n, memory) * self.scale
             return future.view(b, s, c.pred_len, 2) + origin[:, None, None]
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
