@@ -181,6 +181,9 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
         },
         "net_arch": list(config.net_arch),
         "log_std_init": config.log_std_init,
+        # torch uses the multi-tensor Adam only on GPUs by default; on a CPU it halves the step's
+        # ~2.5 ms over the policy's 28 small tensors, a few % of PPO's update
+        "optimizer_kwargs": {"foreach": True},
     }
     common = {
         "learning_rate": config.learning_rate,
