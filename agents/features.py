@@ -13,6 +13,9 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
     (forecast_zero_init=True: the trajectory MLP's last layer is linear and starts at zero, so an
      untrained policy ignores the forecast: see `_mlp`)
+    (forecast_relative=True: each step's offset is taken from where the robot will be then if it
+     keeps its velocity, clipped to +-`NEAR_RANGE_M`: a far future 30 m away no longer outweighs
+     the near one in the pooled features; see `_trajectory_features`)
     (forecast_conflict=True: each agent's row also carries `CONFLICT_DIM` numbers of where its
      forecast samples pass the robot if the robot keeps its velocity: see `_conflict`)
     (joint=True: each agent's row also carries the robot state, relative velocity, distance and
@@ -133,6 +136,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         forecast_dt: float = 1.0,
         conflict_horizon_s: float = 8.0,
         forecast_zero_init: bool = False,
+        forecast_relative: bool = False,
     ):
         super().__init__(observation_space, features_dim)
         shapes = infer_crowd_shapes(observation_space, n_agents)
@@ -150,6 +154,9 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
                 f"forecast_conflict needs forecast_dt > 0 and conflict_horizon_s >= forecast_dt, got "
                 f"{forecast_dt} and {conflict_horizon_s}"
             )
+        self.forecast_relative = bool(forecast_relative) and self.has_forecast
+        if self.forecast_relative and not forecast_dt > 0:
+            raise ValueError(f"forecast_relative needs forecast_dt > 0, got {forecast_dt}")
         self.forecast_dt = float(forecast_dt)
         self.conflict_horizon_s = float(conflict_horizon_s)
         self.robot_net = _mlp([ROBOT_DIM, robot_dim, robot_dim])
@@ -219,7 +226,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         order 1 per agent, it need not be learned from the raw S x H x 2 samples.
         """
         steps = min(forecast.shape[3], int(self.conflict_horizon_s / self.forecast_dt + 1e-9))
-        times = th.arange(1, steps + 1, dtype=forecast.dtype, device=forecast.device) * self.forecast_dt
+        times = self._step_times(steps, forecast)
         ahead = robot[:, None, None, None, 3:5] * times[None, None, None, :, None]  # the robot then
         rel = forecast[:, :, :, :steps] - ahead  # (B, N, S, K, 2)
         dist = rel.norm(dim=-1)
@@ -235,7 +242,9 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         # order: mean closest, mean time, mean miss (2), nearest sample's closest, share within radius
         return th.cat([mean[..., :4], near.min(dim=-1).values[..., None], mean[..., 4:]], dim=-1)
 
-    def _trajectory_features(self, fc: th.Tensor, offsets: th.Tensor) -> th.Tensor:
+    def _trajectory_features(
+        self, fc: th.Tensor, offsets: th.Tensor, robot_velocity: th.Tensor | None = None
+    ) -> th.Tensor:
         """``forecast_net`` of each sample as (offset from robot, displacement from the agent) per step.
 
         ``fc`` (B, N, S, H, 2) in metres, ``offsets`` (B, N, 2) over ``distance_scale``; the network
@@ -244,15 +253,30 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         (W_fc + W_disp) fc - (sum_k W_disp,k) o, and the scale folds into the small weight. The
         same parameters and outputs (to rounding) as the concatenated form, at half the first
         layer's work and none of the copies: in PPO's update this layer and its backward dominated.
+        With ``forecast_relative`` the offsets are taken from where the robot will be instead
+        (``robot_velocity`` (B, 2) m/s in the observation frame).
         """
         batch, n, s, h, _ = fc.shape
         first = self.forecast_net[0]
         w = first.weight.view(-1, h, 4)  # (F, H, [fc x, fc y, disp x, disp y])
-        w_fc = (w[..., :2] + w[..., 2:]).reshape(-1, h * 2) / self.distance_scale
         w_offset = w[..., 2:].sum(dim=1)  # (F, 2)
-        x = fc.reshape(batch, n, s, h * 2) @ w_fc.T + first.bias
+        flat = fc.reshape(batch, n, s, h * 2)
+        if self.forecast_relative:
+            # the first two inputs of each step are where the agent will be relative to the robot
+            # then (at its present velocity), clipped to +-NEAR_RANGE_M and over it
+            robot_then = robot_velocity[:, None, None, None, :] * self._step_times(h, fc)[:, None]
+            near = (fc - robot_then).clamp(-NEAR_RANGE_M, NEAR_RANGE_M).reshape(batch, n, s, h * 2)
+            x = near @ (w[..., :2].reshape(-1, h * 2) / NEAR_RANGE_M).T
+            x = x + flat @ (w[..., 2:].reshape(-1, h * 2) / self.distance_scale).T + first.bias
+        else:
+            w_fc = (w[..., :2] + w[..., 2:]).reshape(-1, h * 2) / self.distance_scale
+            x = flat @ w_fc.T + first.bias
         x = x - (offsets @ w_offset.T)[:, :, None, :]
         return self.forecast_net[1:](x)
+
+    def _step_times(self, steps: int, like: th.Tensor) -> th.Tensor:
+        """(steps,) seconds of forecast steps 1..steps (step k at k x ``forecast_dt``)."""
+        return th.arange(1, steps + 1, dtype=like.dtype, device=like.device) * self.forecast_dt
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Features (B, features_dim) of a batch of flat observations."""
@@ -273,7 +297,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             fc = fc.masked_fill(~mask[:, :, None, None, None], 0.0)  # metres; one pass over the largest key
             weights = observations["forecast_weights"].float().reshape(batch, n, s)
             weights = weights.masked_fill(~mask[..., None], 0.0)
-            summary = (self._trajectory_features(fc, offsets) * weights[..., None]).sum(dim=2)
+            traj = self._trajectory_features(fc, offsets, robot[:, 3:5])
+            summary = (traj * weights[..., None]).sum(dim=2)
             parts.append(summary)
             if self.forecast_conflict:
                 parts.append(self._conflict(robot, fc, weights))

@@ -177,6 +177,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "joint": config.joint_features,
             "forecast_conflict": config.forecast_conflict,
             "forecast_zero_init": config.forecast_zero_init,
+            "forecast_relative": config.forecast_relative,
             "forecast_dt": SETTINGS[_forecast_setting(config)].dt,
         },
         "net_arch": list(config.net_arch),

@@ -74,6 +74,9 @@ class TrainConfig:
     # the forecast encoder's last layer linear and zero at the start, so the policy begins as the
     # forecast-free one (agents.features `_mlp`); off: the encoder of the runs before this switch
     forecast_zero_init: bool = False
+    # each forecast step seen relative to where the robot will be then at its present velocity,
+    # clipped to +-5 m (agents.features NEAR_RANGE_M), instead of to where it is now
+    forecast_relative: bool = False
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
     # PPO: one features extractor for the policy and the value function (SB3's default), or one
     # each, so the value loss (collisions are hard to predict) does not reshape the policy's features

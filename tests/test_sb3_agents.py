@@ -90,12 +90,14 @@ def test_extractor_shape_and_permutation_invariance(n: int, s: int, h: int, kind
     assert th.allclose(ext(permuted), out, atol=1e-5)
 
 
-@pytest.mark.parametrize("conflict", [False, True])
-def test_extractor_ignores_padding_and_handles_no_agents(conflict: bool) -> None:
+@pytest.mark.parametrize(("conflict", "relative"), [(False, False), (True, False), (False, True)])
+def test_extractor_ignores_padding_and_handles_no_agents(conflict: bool, relative: bool) -> None:
     th.manual_seed(0)
     n = 6
     space = _space(n, 4, 9)
-    ext = CrowdFeaturesExtractor(space, features_dim=16, forecast_conflict=conflict)
+    ext = CrowdFeaturesExtractor(
+        space, features_dim=16, forecast_conflict=conflict, forecast_relative=relative
+    )
     obs = _batch(space, [3, 0])
     out = ext(obs)
     assert th.isfinite(out).all()
@@ -115,19 +117,31 @@ def test_extractor_ignores_padding_and_handles_no_agents(conflict: bool) -> None
     assert all(th.isfinite(p.grad).all() for p in ext.parameters() if p.grad is not None)
 
 
-@pytest.mark.parametrize("zero_init", [False, True])
-def test_fused_trajectory_features_equal_the_encoder_on_offsets_and_displacements(zero_init: bool) -> None:
+@pytest.mark.parametrize(("zero_init", "relative"), [(False, False), (True, False), (False, True)])
+def test_fused_trajectory_features_equal_the_encoder_on_offsets_and_displacements(
+    zero_init: bool, relative: bool
+) -> None:
     # the fused first layer must compute what forecast_net computes on [fc, fc - offset] per step,
-    # the input models trained before the fusion were fitted on
+    # the input models trained before the fusion were fitted on (relative: the first pair taken
+    # from where the robot will be at step k x forecast_dt, clipped to +-5 m and over 5 m)
     th.manual_seed(3)
-    ext = CrowdFeaturesExtractor(_space(5, 3, 7), features_dim=8, forecast_zero_init=zero_init)
+    ext = CrowdFeaturesExtractor(
+        _space(5, 3, 7), features_dim=8, forecast_zero_init=zero_init, forecast_relative=relative,
+        forecast_dt=0.5,
+    )  # fmt: skip
     if zero_init:  # give the zero layer weights, or both sides are trivially zero
         th.nn.init.normal_(ext.forecast_net[-1].weight)
     fc = th.randn(4, 5, 3, 7, 2) * 20  # metres
     offsets = th.randn(4, 5, 2)  # over distance_scale, as the encoder sees them
+    velocity = th.randn(4, 2)
     scaled = fc / ext.distance_scale
-    concatenated = th.cat([scaled, scaled - offsets[:, :, None, None, :]], dim=-1).reshape(4, 5, 3, 28)
-    assert th.allclose(ext._trajectory_features(fc, offsets), ext.forecast_net(concatenated), atol=1e-5)
+    first = scaled
+    if relative:
+        robot_then = velocity[:, None, None, None, :] * (0.5 * th.arange(1, 8.0))[:, None]
+        first = (fc - robot_then).clamp(-5.0, 5.0) / 5.0
+    concatenated = th.cat([first, scaled - offsets[:, :, None, None, :]], dim=-1).reshape(4, 5, 3, 28)
+    fused = ext._trajectory_features(fc, offsets, velocity)
+    assert th.allclose(fused, ext.forecast_net(concatenated), atol=1e-5)
 
 
 def test_zero_initialised_forecast_encoder_starts_blind_to_the_forecast_and_then_learns_it() -> None:
