@@ -164,8 +164,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         if self.has_forecast:
             # each sample as (offset from robot, displacement from the agent's current position)
             # forecast_zero_init: the summary starts at zero, so the policy starts as the forecast-free
-            # one and the forecast enters only as far as its gradient says it helps (random
-            # features of S x H x 4 inputs otherwise swamp the agent encoder's input at first)
+            # one and the forecast enters only as its gradient grows it (measured on the plaza: ahead
+            # of the default encoder at 100k steps, behind no forecast from 300k on; README Agents)
             sizes = [self.horizon * 4, forecast_dim, forecast_dim]
             self.forecast_net = _mlp(sizes, zero_out=forecast_zero_init)
             agent_in += forecast_dim + (CONFLICT_DIM if self.forecast_conflict else 0)

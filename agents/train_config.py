@@ -72,7 +72,8 @@ class TrainConfig:
     # velocity (agents.features CONFLICT_DIM: closest approach, its time and side, the share within 1 m)
     forecast_conflict: bool = False
     # the forecast encoder's last layer linear and zero at the start, so the policy begins as the
-    # forecast-free one (agents.features `_mlp`); off: the encoder of the runs before this switch
+    # forecast-free one (agents.features `_mlp`); off: the encoder of the runs before this switch.
+    # Neither this nor forecast_relative closed the gap to no forecast on the plaza (README Agents)
     forecast_zero_init: bool = False
     # each forecast step seen relative to where the robot will be then at its present velocity,
     # clipped to +-5 m (agents.features NEAR_RANGE_M), instead of to where it is now
