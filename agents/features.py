@@ -242,9 +242,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         # order: mean closest, mean time, mean miss (2), nearest sample's closest, share within radius
         return th.cat([mean[..., :4], near.min(dim=-1).values[..., None], mean[..., 4:]], dim=-1)
 
-    def _trajectory_features(
-        self, fc: th.Tensor, offsets: th.Tensor, robot_velocity: th.Tensor | None = None
-    ) -> th.Tensor:
+    def _trajectory_features(self, fc: th.Tensor, offsets: th.Tensor, robot_velocity: th.Tensor) -> th.Tensor:
         """``forecast_net`` of each sample as (offset from robot, displacement from the agent) per step.
 
         ``fc`` (B, N, S, H, 2) in metres, ``offsets`` (B, N, 2) over ``distance_scale``; the network
@@ -253,8 +251,8 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         (W_fc + W_disp) fc - (sum_k W_disp,k) o, and the scale folds into the small weight. The
         same parameters and outputs (to rounding) as the concatenated form, at half the first
         layer's work and none of the copies: in PPO's update this layer and its backward dominated.
-        With ``forecast_relative`` the offsets are taken from where the robot will be instead
-        (``robot_velocity`` (B, 2) m/s in the observation frame).
+        With ``forecast_relative`` the offsets are taken from where the robot will be instead, at
+        ``robot_velocity`` (B, 2) m/s in the observation frame (unused otherwise).
         """
         batch, n, s, h, _ = fc.shape
         first = self.forecast_net[0]
