@@ -33,7 +33,10 @@ from benchmarks.sweeps import (
     SETUP_ERRORS,
     SweepBudget,
     add_sweep_arguments,
+    calibrated_point,
     cap,
+    convergence_cell,
+    pool_training_seeds,
     report_failures,
     run_jobs,
     score,
@@ -64,15 +67,22 @@ def run(
     with_dilong: bool = True,
     progress: bool = True,
     runner: Any = None,
+    training_seeds: int = 1,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """(one record per (horizon, method) with ADE/FDE mean and std over seeds, failed jobs by name).
+    """(one record per (horizon, method) with ADE/FDE mean and std, failed jobs by name).
 
     Each baseline scoring, Di-Long training and Di-Long scoring is a job (`jobs`), run by
-    ``runner`` (default: here, one after another); the records keep the plan's order.
+    ``runner`` (default: here, one after another); the records keep the plan's order. A Di-Long
+    trained with several seeds is one record (`pool_training_seeds`: std across the seeds).
     """
-    planned = jobs(dataset, horizons, budget, data_root, runs, stride, with_dilong)
+    planned = jobs(dataset, horizons, budget, data_root, runs, stride, with_dilong, training_seeds)
     grid = run_jobs(planned, runs, runner, progress, "horizon sweep")
-    records = [grid.results[j.name] for j in planned if j.fn.startswith(MODULE) and j.name in grid.results]
+    scored = [grid.results[j.name] for j in planned if j.fn.startswith(MODULE) and j.name in grid.results]
+    records: list[dict[str, Any]] = []
+    for record in scored:
+        same = [r for r in scored if (r["horizon_s"], r["method"]) == (record["horizon_s"], record["method"])]
+        if record is same[0]:
+            records.append(pool_training_seeds(same) if record["method"] == "dilong" else record)
     return records, grid.failed
 
 
@@ -84,8 +94,10 @@ def jobs(
     runs: Path,
     stride: int,
     with_dilong: bool = True,
+    training_seeds: int = 1,
 ) -> list[Job]:
-    """The sweep's jobs: per horizon the baselines' scorings, then Di-Long's training and scoring."""
+    """The sweep's jobs: per horizon the baselines' scorings, then per training seed Di-Long's
+    training and scoring."""
     planned = []
     for horizon in horizons:
         windows_of, train_dataset = sources(dataset, horizon)
@@ -106,12 +118,15 @@ def jobs(
         if not with_dilong:
             continue
         crop = {"meters_per_cell": BASE_METERS_PER_CELL * max(horizon, 30) / 30}
-        train = training_job(f"{horizon} s: dilong training", runs / f"horizon_{horizon}s", train_dataset,
-                             budget, data_root, window=window, crop=crop)  # fmt: skip
-        planned.append(train)
-        planned.append(Job(f"{horizon} s: dilong", f"{MODULE}:score_dilong", {"crop": crop, **where},
-                           Resources.for_device(budget.threads, "cpu"), after=(train.name,),
-                           permanent=SETUP_ERRORS))  # fmt: skip
+        for seed in range(training_seeds):
+            tag = "" if seed == 0 else f" s{seed}"  # seed 0 keeps the names of the one-seed sweep
+            train = training_job(f"{horizon} s: dilong training{tag}",
+                                 runs / f"horizon_{horizon}s{tag.replace(' ', '-')}", train_dataset,
+                                 budget, data_root, window=window, crop=crop, seed=seed)  # fmt: skip
+            planned.append(train)
+            planned.append(Job(f"{horizon} s: dilong{tag}", f"{MODULE}:score_dilong", {"crop": crop, **where},
+                               Resources.for_device(budget.threads, "cpu"), after=(train.name,),
+                               permanent=SETUP_ERRORS))  # fmt: skip
     return planned
 
 
@@ -167,14 +182,16 @@ def score_dilong(
     inputs: dict[str, Any],
 ) -> dict[str, Any]:
     """The record of the Di-Long its training job (the one input) trained for one horizon (a job)."""
+    from predictors.dilong.training import load_checkpoint
     from predictors.registry import make_predictor
 
     scored = SweepBudget(**budget)
     _, test, where = _windows(dataset, window, scored, data_root)
     (trained,) = inputs.values()
-    best = trained["checkpoint"]
-    predictor = make_predictor("dilong", checkpoint=best)
-    return {"method": "dilong", **where, "checkpoint": best, "crop": crop,
+    path, fields = calibrated_point(trained["checkpoint"], scored, data_root)
+    predictor = make_predictor("dilong", checkpoint=str(path))
+    return {"method": "dilong", **where, "checkpoint": str(path), "crop": crop, **fields,
+            "seed": int(load_checkpoint(path)["train_config"]["seed"]),
             **score(predictor, test, scored, data_root, dataset == "sdd")}  # fmt: skip
 
 
@@ -194,15 +211,32 @@ def markdown(payload: dict[str, Any]) -> str:
         cells = [f"{h} s", f"{first['train_windows']} / {first['test_windows']}{cut}"]
         for m in methods:
             r = by.get((h, m))
-            cells.append("-" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}")
+            spread = f" +- {r['fde_std']:.2f}" if r is not None and r.get("training_seeds", 1) > 1 else ""
+            cells.append("-" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}{spread}")
+        trained = by.get((h, "dilong"))
+        if "dilong" in methods:
+            cells += ["-", "-"] if trained is None else [_temperatures(trained), convergence_cell(trained)]
         rows.append(cells)
+    seeds = max((r.get("training_seeds", 1) for r in records if r["method"] == "dilong"), default=1)
+    trained_over = (f"; dilong: mean over {seeds} training seeds, +- the FDE's std across them" if seeds > 1
+                    else "")  # fmt: skip
     head = (f"**ADE / FDE vs horizon** ({payload['data']}; best of {payload['samples']}, {unit}, mean over "
-            f"{payload.get('seeds', 1)} sampling seeds)\n\n")  # fmt: skip
-    return head + format_table(["horizon", "train / test windows", *methods], rows, markdown=True) + "\n"
+            f"{payload.get('seeds', 1)} sampling seeds{trained_over})\n\n")  # fmt: skip
+    columns = ["horizon", "train / test windows", *methods]
+    if "dilong" in methods:
+        columns += ["dilong T", "dilong epochs (best), training wall, last-quarter val gain"]
+    return head + format_table(columns, rows, markdown=True) + "\n"
+
+
+def _temperatures(record: dict[str, Any]) -> str:
+    """The sampling temperature(s) validation chose, one per training seed."""
+    seeds = record.get("per_seed") or [record]
+    return ", ".join(f"{r['temperature']:g}" for r in seeds if "temperature" in r) or "-"
 
 
 def plot(records: list[dict[str, Any]], path: Path, samples: int, title: str = "") -> None:
-    """ADE and FDE against the horizon, one line per method (error bars: std over sampling seeds)."""
+    """ADE and FDE against the horizon, one line per method (error bars: the records' std, over
+    sampling seeds, or for a Di-Long trained with several seeds across them)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -240,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         parser, args, NAME, args.horizons, [10, 20]
     )
     records, failed = run(dataset, horizons, budget, data_root, runs, args.stride, not args.no_dilong,
-                          not args.quiet, runner)  # fmt: skip
+                          not args.quiet, runner, args.training_seeds)  # fmt: skip
     if not records:
         return report_failures(NAME, failed) or 1
     data = {

@@ -56,11 +56,15 @@ def train_point(
     model: dict[str, Any] | None = None,
     crop: dict[str, Any] | None = None,
     seed: int = 0,
+    train: dict[str, Any] | None = None,
 ) -> Path:
-    """Train (or finish training) one Di-Long of a sweep; returns its best checkpoint."""
+    """Train (or finish training) one Di-Long of a sweep; returns its best checkpoint.
+
+    ``train``: `DiLongTrainConfig` fields over the preset's (e.g. ``{"lr_schedule": "cosine"}``).
+    """
     from predictors.dilong.training import DiLongTrainConfig, resolve_config, train_dilong
 
-    explicit = {"epochs": budget.epochs}
+    explicit = {"epochs": budget.epochs, **(train or {})}
     config = DiLongTrainConfig(
         preset="cpu",
         dataset=dataset,
@@ -95,9 +99,10 @@ def train_point_job(
     model: dict[str, Any] | None = None,
     crop: dict[str, Any] | None = None,
     seed: int = 0,
+    train: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """`train_point` as a grid job (plain arguments in, ``{"checkpoint": path}`` out)."""
-    best = train_point(Path(out), dataset, SweepBudget(**budget), data_root, window, model, crop, seed)
+    best = train_point(Path(out), dataset, SweepBudget(**budget), data_root, window, model, crop, seed, train)
     return {"checkpoint": str(best)}
 
 
@@ -115,6 +120,7 @@ def training_job(
     model: dict[str, Any] | None = None,
     crop: dict[str, Any] | None = None,
     seed: int = 0,
+    train: dict[str, Any] | None = None,
 ) -> Any:
     """The `Job` of one sweep point's training: ``budget.threads`` CPUs (1 by default), a GPU
     where ``budget.device`` is CUDA."""
@@ -122,6 +128,8 @@ def training_job(
 
     config = {"out": str(out), "dataset": dataset, "budget": asdict(budget), "data_root": data_root,
               "window": window, "model": model, "crop": crop, "seed": seed}  # fmt: skip
+    if train:  # only when set, so the keys (records) of the jobs before this option stay
+        config["train"] = train
     resources = Resources.for_device(budget.threads, budget.device)
     return Job(name, "benchmarks.sweeps:train_point_job", config, resources, permanent=SETUP_ERRORS)
 
@@ -182,7 +190,11 @@ def add_sweep_arguments(parser, datasets: dict, point: str) -> None:
     )
     parser.add_argument("--dataset", choices=sorted(datasets), default="sdd")
     parser.add_argument("--epochs", type=int, default=15, help=f"Di-Long training epochs per {point}")
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=3, help="sampling seeds of each score")
+    parser.add_argument(
+        "--training-seeds", type=int, default=1,
+        help=f"Di-Long training seeds per {point} (2+: mean and std across them)",
+    )  # fmt: skip
     parser.add_argument(
         "--threads", type=int, default=None, help=f"CPUs (torch threads) of each {point}'s jobs"
     )
@@ -227,7 +239,7 @@ def sweep_payload(name: str, args, dataset: str, budget: SweepBudget, **fields: 
 
 def check_budget_args(parser, args) -> None:
     """``parser.error`` for a sweep's --epochs, --seeds or --threads below 1."""
-    for name in ("epochs", "seeds", "threads"):
+    for name in ("epochs", "seeds", "threads", "training_seeds"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             parser.error(f"--{name} must be at least 1, got {value}")
@@ -293,6 +305,71 @@ def calibrated(best: Path, target: Path, budget: SweepBudget, data_root: str | N
         calibrate_temperature(best, target, seeds=budget.seeds, samples=budget.samples, data_root=data_root,
                               progress=False)  # fmt: skip
     return load_checkpoint(target)["calibration"]
+
+
+def calibrated_point(
+    best: str | Path, budget: SweepBudget, data_root: str | None
+) -> tuple[Path, dict[str, Any]]:
+    """(``calibrated.pt`` beside a sweep point's ``best.pt``, the record fields of both): the
+    temperature its validation windows chose and how its training converged (`convergence`).
+
+    Every Di-Long of a sweep is sampled as the shipped checkpoint is, at the temperature its own
+    validation windows pick, so a point is not judged at a temperature its maps were not made for.
+    """
+    best = Path(best)
+    target = best.with_name("calibrated.pt")
+    calibration = calibrated(best, target, budget, data_root)
+    trained = convergence(best.with_name("metrics.csv"))
+    fields = {"temperature": calibration["temperature"],
+              **{k: v for k, v in trained.items() if k not in ("val_fde_m", "val_fde_px")}}  # fmt: skip
+    return target, fields
+
+
+#: The scores `pool_training_seeds` averages over training seeds (those every record has).
+POOLED_SCORES = ("ade", "fde", "ade_m", "fde_m", "kde_nll", "miss_rate")
+
+
+def pool_training_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """One record of a sweep point from its records per training seed (same point, other seeds).
+
+    ADE/FDE (px and m) are the mean over the seeds; with two or more seeds their ``_std`` is the
+    standard deviation across training seeds (ddof 1), what a reader needs to judge a difference
+    between points; with one it stays the sampling std of that one model. ``per_seed`` keeps each
+    seed's scores, temperature and convergence; the convergence fields are the seeds' (epochs,
+    the latest best epoch, the mean training time, the largest last-quarter gain).
+    """
+    if not records:
+        raise ValueError("no records to pool")
+    first = records[0]
+    if len(records) == 1:
+        return {**first, "training_seeds": 1, "spread": "sampling seeds"}
+    out = {k: v for k, v in first.items() if k not in ("seed", "checkpoint", "temperature", "calibration")}
+    for key in POOLED_SCORES:
+        values = [r.get(key) for r in records]
+        if any(v is None for v in values):
+            continue
+        out[key] = float(np.mean(values))
+        out[f"{key}_std"] = float(np.std(values, ddof=1))
+    keep = ("seed", "checkpoint", "temperature", "ade", "fde", "kde_nll", "miss_rate", "epochs", "best_epoch",
+            "train_seconds", "last_quarter_gain", "plateaued")  # fmt: skip
+    out["per_seed"] = [{k: r[k] for k in keep if k in r} for r in records]
+    if all("best_epoch" in r for r in records):
+        gains = [r["last_quarter_gain"] for r in records if r.get("last_quarter_gain") is not None]
+        out.update(best_epoch=max(r["best_epoch"] for r in records),
+                   train_seconds=float(np.mean([r["train_seconds"] for r in records])),
+                   last_quarter_gain=max(gains) if gains else None,
+                   plateaued=all(r.get("plateaued") for r in records))  # fmt: skip
+    out.update(training_seeds=len(records), spread="training seeds")
+    return out
+
+
+def convergence_cell(record: dict[str, Any]) -> str:
+    """ "epochs (best), wall, plateau" of a record with `convergence` fields ("-" without them)."""
+    if "epochs" not in record or "best_epoch" not in record:
+        return "-"
+    gain = record.get("last_quarter_gain")
+    judged = "-" if gain is None else f"{100 * gain:+.1f} %" + (" plateau" if record.get("plateaued") else "")
+    return f"{record['epochs']} ({record['best_epoch']}), {record['train_seconds'] / 60:.0f} min, {judged}"
 
 
 def score_checkpoint(

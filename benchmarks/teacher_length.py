@@ -27,7 +27,10 @@ from benchmarks.sweeps import (
     SETUP_ERRORS,
     SweepBudget,
     add_sweep_arguments,
+    calibrated_point,
     cap,
+    convergence_cell,
+    pool_training_seeds,
     report_failures,
     run_jobs,
     score,
@@ -54,23 +57,38 @@ def run(
     runs: Path,
     progress: bool = True,
     runner: Any = None,
+    training_seeds: int = 1,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]]:
     """(one record per anchor, the reference rows: no distillation and cv-sampled, failed jobs).
 
     Each training and scoring is a job (`jobs`), run by ``runner`` (default: here, one after
-    another); the records keep the plan's order.
+    another); the records keep the plan's order. A point trained with several seeds is one
+    record (`pool_training_seeds`: std across the seeds).
     """
-    planned = jobs(dataset, anchors, budget, data_root, runs)
+    planned = jobs(dataset, anchors, budget, data_root, runs, training_seeds)
     grid = run_jobs(planned, runs, runner, progress, "teacher length sweep")
     done = grid.results
+
+    def pooled(name: str) -> dict[str, Any] | None:
+        scored = [done[n] for n in (_seeded(name, s) for s in range(training_seeds)) if n in done]
+        return pool_training_seeds(scored) if scored else None
+
     records = []
     for anchor in anchors:
-        name = f"anchor {anchor} s"
-        if name in done:
-            scored = done[name]
+        scored = pooled(f"anchor {anchor} s")
+        if scored is not None:
             records.append({"anchor_s": anchor, "teacher_obs_s": OBS_S + anchor, **scored})
-    references = [{"method": method, **done[name]} for name, method in REFERENCES.items() if name in done]
+    references = []
+    for name, method in REFERENCES.items():
+        scored = pooled(name) if name != "cv-sampled" else done.get(name)
+        if scored is not None:
+            references.append({"method": method, **scored})
     return records, references, grid.failed
+
+
+def _seeded(name: str, seed: int) -> str:
+    """A point's job name for a training seed (seed 0 keeps the one-seed sweep's name)."""
+    return name if seed == 0 else f"{name} s{seed}"
 
 
 #: Reference job name -> its row's method.
@@ -78,9 +96,15 @@ REFERENCES = {"no distillation": "Di-Long w/o distillation", "cv-sampled": "cv-s
 
 
 def jobs(
-    dataset: str, anchors: list[int], budget: SweepBudget, data_root: str | None, runs: Path
+    dataset: str,
+    anchors: list[int],
+    budget: SweepBudget,
+    data_root: str | None,
+    runs: Path,
+    training_seeds: int = 1,
 ) -> list[Job]:
-    """A training and a scoring job per anchor, then the no-distillation pair and cv-sampled."""
+    """A training and a scoring job per anchor and training seed, then the no-distillation pairs
+    and cv-sampled."""
     _, train_dataset = DATASETS[dataset]
     where = {"dataset": dataset, "budget": scoring(budget), "data_root": data_root}
     cpus = Resources.for_device(budget.threads, "cpu")
@@ -88,10 +112,14 @@ def jobs(
     points = [(f"anchor {a} s", f"anchor_{a}s", {"anchor": a, "distillation": "full"}) for a in anchors]
     points.append(("no distillation", "no_distillation", {"distillation": "none"}))
     for name, folder, model in points:
-        train = training_job(
-            f"{name}: training", runs / folder, train_dataset, budget, data_root, model=model
-        )
-        planned += [train, Job(name, f"{MODULE}:score_student", where, cpus, (train.name,), SETUP_ERRORS)]
+        for seed in range(training_seeds):
+            seeded, tag = _seeded(name, seed), "" if seed == 0 else f"-s{seed}"
+            train = training_job(f"{seeded}: training", runs / f"{folder}{tag}", train_dataset, budget,
+                                 data_root, model=model, seed=seed)  # fmt: skip
+            planned += [
+                train,
+                Job(seeded, f"{MODULE}:score_student", where, cpus, (train.name,), SETUP_ERRORS),
+            ]
     planned.append(Job("cv-sampled", f"{MODULE}:score_cv_sampled", where, permanent=SETUP_ERRORS))
     return planned
 
@@ -106,17 +134,19 @@ def _test(dataset: str, budget: SweepBudget, data_root: str | None) -> Any:
 def score_student(
     dataset: str, budget: dict[str, Any], data_root: str | None, inputs: dict[str, Any]
 ) -> dict[str, Any]:
-    """The student its training job (the one input) trained, scored on the test windows (a job)."""
+    """The student its training job (the one input) trained, calibrated on its validation windows,
+    scored on the test windows (a job)."""
+    from predictors.dilong.training import load_checkpoint
     from predictors.registry import make_predictor
 
     scored = SweepBudget(**budget)
     (trained,) = inputs.values()
-    predictor = make_predictor("dilong", checkpoint=trained["checkpoint"])
+    path, fields = calibrated_point(trained["checkpoint"], scored, data_root)
+    predictor = make_predictor("dilong", checkpoint=str(path))
     test = _test(dataset, scored, data_root)
-    return {
-        "checkpoint": trained["checkpoint"],
-        **score(predictor, test, scored, data_root, dataset == "sdd"),
-    }
+    seed = int(load_checkpoint(path)["train_config"]["seed"])
+    return {"checkpoint": str(path), "seed": seed, **fields,
+            **score(predictor, test, scored, data_root, dataset == "sdd")}  # fmt: skip
 
 
 def score_cv_sampled(dataset: str, budget: dict[str, Any], data_root: str | None) -> dict[str, Any]:
@@ -139,16 +169,31 @@ def markdown(payload: dict[str, Any]) -> str:
     def cell(r: dict, m: str) -> str:
         return f"{r[m]:.2f} +- {r[f'{m}_std']:.2f}"
 
-    rows = [
-        [f"{r['teacher_obs_s']} s", f"{r['anchor_s']} s", cell(r, "ade"), cell(r, "fde")] for r in records
-    ]
-    rows += [[r["method"], "-", cell(r, "ade"), cell(r, "fde")] for r in refs]
+    def trained(r: dict) -> list[str]:
+        seeds = r.get("per_seed") or [r]
+        temperatures = ", ".join(f"{x['temperature']:g}" for x in seeds if "temperature" in x) or "-"
+        return [temperatures, convergence_cell(r)]
+
+    rows = [[f"{r['teacher_obs_s']} s", f"{r['anchor_s']} s", cell(r, "ade"), cell(r, "fde"), *trained(r)]
+            for r in records]  # fmt: skip
+    rows += [[r["method"], "-", cell(r, "ade"), cell(r, "fde"), *trained(r)] for r in refs]
+    seeds = max((r.get("training_seeds", 1) for r in [*records, *refs]), default=1)
+    spread = (f"mean over {seeds} training seeds +- the std across them (each scored over "
+              f"{payload['seeds']} sampling seeds)" if seeds > 1 else
+              f"mean +- std over {payload['seeds']} sampling seeds of one trained model per row")  # fmt: skip
     head = (
         f"**Student ADE / FDE vs the teacher's observation t_p + t_a** ({payload['data']}; "
-        f"best of {payload['samples']}, {unit}, mean +- std over {payload['seeds']} sampling seeds of one "
-        "trained model per row)\n\n"
+        f"best of {payload['samples']}, {unit}, {spread})\n\n"
     )
-    return head + format_table(["teacher observes", "t_a", "ADE", "FDE"], rows, markdown=True) + "\n"
+    columns = [
+        "teacher observes",
+        "t_a",
+        "ADE",
+        "FDE",
+        "T",
+        "epochs (best), training wall, last-quarter val gain",
+    ]
+    return head + format_table(columns, rows, markdown=True) + "\n"
 
 
 def plot(
@@ -188,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         parser.error(f"--anchors must lie in [0, {PRED_S}) s (the teacher must predict something); got {bad}")
     dataset, anchors, budget, data_root, runs, runner = sweep_setup(parser, args, NAME, args.anchors, [0, 15])
-    records, references, failed = run(dataset, anchors, budget, data_root, runs, not args.quiet, runner)
+    records, references, failed = run(
+        dataset, anchors, budget, data_root, runs, not args.quiet, runner, args.training_seeds
+    )
     if not records and not references:
         return report_failures(NAME, failed) or 1
     data = {"sdd": "processed SDD long-term windows (Y-Net split)", "synthetic": "the embedded plaza"}[

@@ -18,8 +18,11 @@ above a finished run's trains it further), and is then
 - judged for convergence from its ``metrics.csv``: the best validation FDE of the last quarter
   of its epochs against the best before them (under 3 % better: plateaued).
 
-The training wall time is the sum of the epochs' seconds in ``metrics.csv`` (training and
-validation; other jobs sharing the cores slow it). ``--quick`` trains tiny models on the embedded
+The training wall time is the sum of the epochs' seconds in ``metrics.csv`` (the training
+passes; validation, a few per cent more, is not in it; other jobs sharing the cores slow it).
+``--training-seeds N`` trains every candidate with seeds 0..N-1 (seed 0 in ``<runs>/<name>``,
+the others in ``<name>-s<k>``) and reports the mean and the std across them: one seed of this
+preset spreads by more than most candidates differ. ``--quick`` trains tiny models on the embedded
 plaza for a few seconds (CI); its numbers mean nothing.
 
     python -m benchmarks.tradeoff [--candidates cpu cpu-goal ...] [--epochs 100] [--runs DIR]
@@ -44,6 +47,8 @@ from benchmarks.sweeps import (
     calibrated,
     check_budget_args,
     convergence,
+    convergence_cell,
+    pool_training_seeds,
     report_failures,
     run_jobs,
     score_checkpoint,
@@ -58,11 +63,13 @@ LATENCY_AGENTS = 20
 
 @dataclass(frozen=True)
 class Candidate:
-    """A `cpu`-preset variant: what it changes, and its DiLongConfig and CropSpec overrides."""
+    """A `cpu`-preset variant: what it changes, and its DiLongConfig, CropSpec and
+    DiLongTrainConfig overrides."""
 
     change: str
     model: dict[str, Any] = field(default_factory=dict)
     crop: dict[str, Any] = field(default_factory=dict)
+    train: dict[str, Any] = field(default_factory=dict)
 
 
 CANDIDATES: dict[str, Candidate] = {
@@ -72,6 +79,16 @@ CANDIDATES: dict[str, Candidate] = {
     "cpu-goal": Candidate("+ goal and waypoint coordinates in the decoder's tokens", {"goal_coords": True}),
     "cpu-sigma1": Candidate("heatmaps of sigma 1 cell (2 m): sharper inputs and targets", {"sigma": 1.0}),
     "cpu-sigma3": Candidate("heatmaps of sigma 3 cells (6 m): wider inputs and targets", {"sigma": 3.0}),
+    "cpu-cosine": Candidate(
+        "learning rate decayed along a cosine to 1 % by the last epoch (constant before)",
+        train={"lr_schedule": "cosine"},
+    ),
+    "cpu-cosine-64": Candidate(
+        "+ 64 x 64 cells at 1 m (the same 64 m of map, twice as fine), heatmap sigma 4 cells (4 m)",
+        model={"sigma": 4.0},
+        crop={"grid": 64, "meters_per_cell": 1.0},
+        train={"lr_schedule": "cosine"},
+    ),
 }
 
 
@@ -107,8 +124,13 @@ def run(
     threads: int,
     progress: bool = True,
     runner: Any = None,
+    training_seeds: int = 1,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """(one record per candidate plus the shipped checkpoint's, failed trainings by job name)."""
+    """(one record per candidate plus the shipped checkpoint's, failed trainings by job name).
+
+    A candidate trained with several seeds is one record (`pool_training_seeds`: the mean and
+    the std across seeds, each seed in ``per_seed``); its first seed is the one timed.
+    """
     import torch
 
     from benchmarks.throughput.latency import latency_request, latency_windows
@@ -118,8 +140,10 @@ def run(
     from predictors.registry import make_predictor
 
     train_set = "sdd" if dataset == "sdd" else "synthetic"
-    jobs = [training_job(f"train:{n}", runs / n, train_set, budget, data_root, model=CANDIDATES[n].model,
-                         crop=CANDIDATES[n].crop) for n in names]  # fmt: skip
+    jobs = [training_job(f"train:{folder}", runs / folder, train_set, budget, data_root,
+                         model=CANDIDATES[n].model, crop=CANDIDATES[n].crop, seed=seed,
+                         train=CANDIDATES[n].train or None)
+            for n in names for seed, folder in _seed_folders(n, training_seeds)]  # fmt: skip
     grid = run_jobs(jobs, runs, runner, progress, "trade-off trainings")
     torch.set_num_threads(threads)
     checkpoints = {"shipped": Path(DEFAULT_CHECKPOINT)}
@@ -127,28 +151,40 @@ def run(
     before = SHIPPED_DIR / f"{FIRST_DEFAULT}.pt"
     if dataset == "sdd" and before.is_file():  # the shipped weights before their temperature was chosen
         checkpoints["shipped before"] = before
+    trained: dict[str, list[str]] = {}  # candidate -> the run folders of its finished seeds
     for n in names:
-        if f"train:{n}" in grid.results:
-            checkpoints[n] = runs / n / "calibrated.pt"
-            calibrations[n] = calibrated(runs / n / "best.pt", checkpoints[n], budget, data_root)
+        for _, folder in _seed_folders(n, training_seeds):
+            if f"train:{folder}" in grid.results:
+                checkpoints[folder] = runs / folder / "calibrated.pt"
+                calibrations[folder] = calibrated(runs / folder / "best.pt", checkpoints[folder], budget,
+                                                  data_root)  # fmt: skip
+                trained.setdefault(n, []).append(folder)
     windows = load_eval_windows(EvalConfig(dataset=dataset, data_root=data_root))
     predictors = {
         label: make_predictor("dilong", checkpoint=str(path)) for label, path in checkpoints.items()
     }
+    scores = {label: score_checkpoint(path, dataset, windows, budget, data_root, predictors[label])
+              for label, path in checkpoints.items()}  # fmt: skip
     records = []
-    for label, path in checkpoints.items():
-        record = {"candidate": label, **score_checkpoint(path, dataset, windows, budget, data_root,
-                                                         predictors[label])}  # fmt: skip
-        record["calibration"] = calibrations.get(label)
+    for label in ("shipped", "shipped before"):
+        if label not in checkpoints:
+            continue
+        record = {"candidate": label, **scores[label], "calibration": calibrations.get(label)}
         if label == "shipped":
             record["change"] = f"the default shipped checkpoint ({DEFAULT_CHECKPOINT.stem})"
-        elif label == "shipped before":
-            record["change"] = f"{FIRST_DEFAULT}: the same weights at Y-Net's temperature, before calibration"
         else:
-            c = CANDIDATES[label]
-            record.update({"change": c.change, "model": c.model, "crop": c.crop})
-            record.update(convergence(runs / label / "metrics.csv"))
+            record["change"] = f"{FIRST_DEFAULT}: the same weights at Y-Net's temperature, before calibration"
         records.append(record)
+    for n, folders in trained.items():
+        c = CANDIDATES[n]
+        per_seed = [{**scores[f], "seed": seed, "calibration": calibrations[f],
+                     **convergence(runs / f / "metrics.csv")}
+                    for seed, f in _seed_folders(n, training_seeds) if f in folders]  # fmt: skip
+        record = pool_training_seeds(per_seed)
+        record.update({"candidate": n, "change": c.change, "model": c.model, "crop": c.crop, "train": c.train,
+                       "timed": folders[0]})  # fmt: skip
+        records.append(record)
+    predictors = {r["candidate"]: predictors[r.get("timed", r["candidate"])] for r in records}
     source = "sdd-processed" if dataset == "sdd" else "synthetic"
     lw, rows, context, scene = latency_windows(data_root, source)
     request = latency_request(lw, rows, context, LATENCY_AGENTS)
@@ -161,28 +197,35 @@ def run(
     return records, grid.failed
 
 
+def _seed_folders(name: str, training_seeds: int) -> list[tuple[int, str]]:
+    """(training seed, run folder) of a candidate: seed 0 in ``name`` (the one-seed study's), then
+    ``name-s1`` ..."""
+    return [(seed, name if seed == 0 else f"{name}-s{seed}") for seed in range(training_seeds)]
+
+
 def markdown(payload: dict[str, Any]) -> str:
     """The trade-off table: accuracy, training, latency and convergence per candidate."""
     unit = payload["records"][0].get("unit", "px")
+    seeds = payload.get("training_seeds", 1)
+    spread = (f"candidates: mean +- std over {seeds} training seeds, each scored over {payload['seeds']} "
+              "sampling seeds; the shipped rows: over sampling seeds" if seeds > 1 else
+              f"mean +- std over {payload['seeds']} sampling seeds of one training seed")  # fmt: skip
     head = (f"**Di-Long candidates on {payload['dataset']} long-term test** (best of {payload['samples']}; "
-            f"{unit}; mean +- std over {payload['seeds']} sampling seeds of one training seed; latency: "
+            f"{unit}; {spread}; latency: "
             f"{LATENCY_AGENTS} pedestrians x {payload['samples']} samples x 30 s, median (min) of "
             f"{payload['repeats']} interleaved calls, {payload['latency_threads']} threads)\n")  # fmt: skip
 
     def pm(r: dict, key: str) -> str:
         v, s = r.get(key), r.get(f"{key}_std")
-        spread = s is not None and payload["seeds"] > 1  # one seed has no spread to show
+        spread = s is not None and (payload["seeds"] > 1 or r.get("training_seeds", 1) > 1)
         return "-" if v is None else f"{v:.2f}" + (f" +- {s:.2f}" if spread else "")
 
     rows = []
     for r in payload["records"]:
         lat = r["latency"]
-        gain = r.get("last_quarter_gain")
-        conv = "-" if "epochs" not in r else (
-            f"{r['epochs']} ({r['best_epoch']}), {r['train_seconds'] / 60:.0f} min, "
-            + ("-" if gain is None else f"{100 * gain:+.1f} %") + (" plateau" if r.get("plateaued") else "")
-        )  # fmt: skip
-        rows.append([r["candidate"], r["change"], f"{r['temperature']:g}", pm(r, "ade"), pm(r, "fde"),
+        conv = convergence_cell(r)
+        temperature = ", ".join(f"{x['temperature']:g}" for x in r.get("per_seed") or [r])
+        rows.append([r["candidate"], r["change"], temperature, pm(r, "ade"), pm(r, "fde"),
                      pm(r, "kde_nll"), pm(r, "miss_rate"), f"{lat['median_ms']:.1f} ({lat['min_ms']:.1f}) ms",
                      f"{lat['ratio_to_shipped']:.2f}x", conv])  # fmt: skip
     cols = ["candidate", "what changes", "T", "ADE", "FDE", "KDE-NLL", "miss rate", "latency",
@@ -220,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", nargs="+", choices=sorted(CANDIDATES), default=list(CANDIDATES))
     parser.add_argument("--epochs", type=int, default=100, help="training epochs per candidate")
     parser.add_argument("--seeds", type=int, default=3, help="sampling seeds of the test scores")
+    parser.add_argument("--training-seeds", type=int, default=1,
+                        help="training seeds per candidate (2+: mean and std across them)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each training job")
     parser.add_argument("--repeats", type=int, default=30, help="interleaved latency rounds")
     parser.add_argument("--latency-threads", type=int, default=2, help="torch threads while timing")
@@ -248,13 +293,15 @@ def main(argv: list[str] | None = None) -> int:
         args.runs if args.runs is not None else args.out / "runs"
     ) / f"{NAME}-{'quick' if args.quick else dataset}"
     records, failed = run(args.candidates, budget, dataset, data_root, runs, args.repeats,
-                          args.latency_threads, progress=not args.quiet, runner=runner)  # fmt: skip
+                          args.latency_threads, progress=not args.quiet, runner=runner,
+                          training_seeds=args.training_seeds)  # fmt: skip
     data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"
     differs = (f"the paper trains 500 epochs at 256 x 256 on a GPU; here {budget.epochs} epochs of the cpu "
-               "preset's variants on 2 CPU cores, one training seed each")  # fmt: skip
+               f"preset's variants on 2 CPU cores, {args.training_seeds} training seed(s) each")  # fmt: skip
     payload = {"benchmark": NAME, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
                "data": data, "differs_from_paper": differs,
                "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
+               "training_seeds": args.training_seeds,
                "repeats": args.repeats, "latency_threads": args.latency_threads,
                "plateau_gain": PLATEAU_GAIN, "records": records, "plots": [f"{NAME}.png"],
                **({"failed_jobs": {j: str(w) for j, w in failed.items()}} if failed else {})}  # fmt: skip

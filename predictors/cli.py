@@ -95,7 +95,8 @@ def cmd_predict_eval(args: argparse.Namespace) -> int:
 def cmd_predict_train(args: argparse.Namespace) -> int:
     from predictors.dilong.training import DiLongTrainConfig, resolve_config, train_dilong
 
-    explicit = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr") if getattr(args, k) is not None}
+    explicit = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr", "lr_schedule")
+                if getattr(args, k) is not None}  # fmt: skip
     config = DiLongTrainConfig(
         preset=args.config,
         dataset=args.dataset,
@@ -244,6 +245,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=None, help="default: the preset's")
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--lr", type=float, default=None, help="default: the preset's")
+    p.add_argument(
+        "--lr-schedule", choices=("constant", "cosine"), default=None,
+        help="constant, or cosine decay to 1%% of --lr by the last epoch (default: the preset's)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--resume", action="store_true", help="continue from OUT/last.pt exactly (with the run's settings)"

@@ -49,9 +49,39 @@ def test_horizon_markdown_from_payload_alone() -> None:
     ]}  # fmt: skip
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
             for line in horizon.markdown(payload).splitlines() if line.startswith("| ")}  # fmt: skip
-    assert rows["horizon"] == ["train / test windows", "cv", "dilong"]
-    assert rows["10 s"] == ["10 / 4", "1.00 / 2.00", "0.50 / 1.25"]
-    assert rows["20 s"] == ["10 / 4", "3.00 / 6.00", "-"]  # no dilong row at 20 s
+    assert rows["horizon"][:3] == ["train / test windows", "cv", "dilong"]
+    assert rows["horizon"][3:] == ["dilong T", "dilong epochs (best), training wall, last-quarter val gain"]
+    assert rows["10 s"] == ["10 / 4", "1.00 / 2.00", "0.50 / 1.25", "-", "-"]
+    assert rows["20 s"] == ["10 / 4", "3.00 / 6.00", "-", "-", "-"]  # no dilong row at 20 s
+
+
+def test_training_seeds_pool_into_one_record_with_their_spread() -> None:
+    from benchmarks.sweeps import convergence_cell, pool_training_seeds
+
+    def seed(i: int, fde: float, gain: float) -> dict:
+        return {"method": "dilong", "horizon_s": 10, "seed": i, "temperature": 0.7 + i, "ade": fde / 2,
+                "fde": fde, "ade_m": fde / 60, "fde_m": fde / 30, "ade_std": 0.1, "fde_std": 0.2,
+                "unit": "px", "train_windows": 10, "test_windows": 4, "epochs": 100, "best_epoch": 60 + i,
+                "train_seconds": 600.0 + 60 * i, "last_quarter_gain": gain,
+                "plateaued": gain < 0.03}  # fmt: skip
+
+    one = pool_training_seeds([seed(0, 100.0, 0.01)])
+    assert one["training_seeds"] == 1 and one["fde_std"] == 0.2  # one model: the sampling std stays
+    two = pool_training_seeds([seed(0, 100.0, 0.01), seed(1, 110.0, 0.05)])
+    assert two["fde"] == pytest.approx(105.0) and two["ade"] == pytest.approx(52.5)
+    assert two["fde_std"] == pytest.approx(7.0711, abs=1e-3)  # across the two seeds, ddof 1
+    assert [r["seed"] for r in two["per_seed"]] == [0, 1] and "temperature" not in two
+    assert two["plateaued"] is False and two["last_quarter_gain"] == 0.05  # the worst seed decides
+    assert convergence_cell(two) == "100 (61), 10 min, +5.0 %"
+    assert convergence_cell(one) == "100 (60), 10 min, +1.0 % plateau"
+    text = horizon.markdown({"data": "fixture", "samples": 20, "records": [two]})
+    row = next(
+        [c.strip() for c in line.split("|")[2:-1]] for line in text.splitlines() if line.startswith("| 10 s")
+    )
+    assert row[1:] == ["52.50 / 105.00 +- 7.07", "0.7, 1.7", "100 (61), 10 min, +5.0 %"]
+    assert "mean over 2 training seeds" in text
+    with pytest.raises(ValueError, match="no records"):
+        pool_training_seeds([])
 
 
 def test_sdd_horizons_up_to_30_s_train_and_score_on_the_ynet_windows_cut(
@@ -74,16 +104,31 @@ def test_sdd_horizons_up_to_30_s_train_and_score_on_the_ynet_windows_cut(
 
 def test_teacher_length_quick_sweeps_the_anchor(tmp_path: Path, cache_dir: Path) -> None:
     out = tmp_path / "results"
-    argv = ["--quick", "--quiet", "--out", str(out), "--runs", str(tmp_path / "runs")]
+    argv = [
+        "--quick",
+        "--quiet",
+        "--out",
+        str(out),
+        "--runs",
+        str(tmp_path / "runs"),
+        "--training-seeds",
+        "2",
+    ]
     assert teacher_length.main(argv) == 0
     payload = json.loads((out / "teacher_length.json").read_text())
     assert [r["teacher_obs_s"] for r in payload["records"]] == [5, 20]
     assert [r["method"] for r in payload["references"]] == ["Di-Long w/o distillation", "cv-sampled"]
     for r in payload["records"] + payload["references"]:
         _finite_scores(r)
-    configs = [
-        json.loads((Path(r["checkpoint"]).parent / "config.json").read_text()) for r in payload["records"]
-    ]
+    for r in payload["records"] + payload["references"][:1]:  # every Di-Long: two seeds, each calibrated
+        assert r["training_seeds"] == 2 and [s["seed"] for s in r["per_seed"]] == [0, 1]
+        assert r["per_seed"][0]["checkpoint"] != r["per_seed"][1]["checkpoint"]
+        assert all(
+            Path(s["checkpoint"]).name == "calibrated.pt" and s["temperature"] > 0 for s in r["per_seed"]
+        )
+        assert r["epochs"] == 1 and r["best_epoch"] == 1
+    configs = [json.loads((Path(r["per_seed"][0]["checkpoint"]).parent / "config.json").read_text())
+               for r in payload["records"]]  # fmt: skip
     anchors = [c["model_config"]["anchor"] for c in configs]
     assert anchors == [0, 15]
     assert (out / "teacher_length.png").read_bytes()[:8] == PNG

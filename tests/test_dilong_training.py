@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -53,6 +54,55 @@ def test_resume_matches_an_uninterrupted_run(tmp_path: Path, data_root: Path, ca
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_cosine_schedule_decays_to_its_final_rate_and_resumes_exactly(
+    tmp_path: Path, data_root: Path, cache_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import predictors.dilong.training as training
+
+    def cosine(out: Path) -> DiLongTrainConfig:
+        cfg = _config(out, data_root, epochs=2)
+        cfg.lr_schedule, cfg.lr_final_ratio = "cosine", 0.1
+        return cfg
+
+    rates = [training.learning_rate(cosine(tmp_path / "x"), s, 10) for s in range(10)]
+    assert rates[0] == pytest.approx(cosine(tmp_path / "x").lr) and rates[-1] == pytest.approx(0.1 * rates[0])
+    assert all(a > b for a, b in itertools.pairwise(rates))  # strictly falling
+    straight = train_dilong(cosine(tmp_path / "a"), progress=False)
+    last = load_checkpoint(straight / "last.pt")
+    assert last["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.1 * cosine(tmp_path / "a").lr)
+
+    real, calls = training.validate, []
+
+    def killed_in_epoch_two(*args, **kwargs):  # the kill: during epoch 2, before its commit
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(training, "validate", killed_in_epoch_two)
+    with pytest.raises(KeyboardInterrupt):
+        train_dilong(cosine(tmp_path / "b"), progress=False)
+    monkeypatch.setattr(training, "validate", real)
+    assert load_checkpoint(tmp_path / "b" / "last.pt")["epoch"] == 0
+    resumed = train_dilong(cosine(tmp_path / "b"), resume=True, progress=False)
+    a, b = last["model"], load_checkpoint(resumed / "last.pt")["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    longer = cosine(tmp_path / "b")
+    longer.epochs = 3  # the decay is laid over 2 epochs: a third would restart it, silently
+    with pytest.raises(ValueError, match=r"decays its learning rate over 2 epochs .*pass --epochs 2"):
+        train_dilong(longer, resume=True, progress=False)
+
+
+def test_stored_configs_from_before_the_schedule_read_as_constant() -> None:
+    from predictors.dilong.training import effective_settings
+
+    now = resolve_config(DiLongTrainConfig(lr_schedule="constant"), {"lr_schedule": "constant"}).to_dict()
+    before = {k: v for k, v in now.items() if k not in ("lr_schedule", "lr_final_ratio")}
+    assert effective_settings(before) == effective_settings(now)
+    assert effective_settings(before)["lr_schedule"] == "constant"
 
 
 def test_resume_refuses_another_model(tmp_path: Path, data_root: Path, cache_dir: Path) -> None:

@@ -80,6 +80,11 @@ class DiLongTrainConfig:
     epochs: int = 30
     batch_size: int = 16
     lr: float = 3e-4
+    # "constant": Adam at ``lr`` throughout; "cosine": ``lr`` decayed along a half cosine to
+    # ``lr`` x ``lr_final_ratio`` at the last step (`learning_rate`), so the last epochs settle
+    # instead of swinging (at a constant 5e-4 the validation FDE swung 100-300 px between epochs)
+    lr_schedule: str = "constant"
+    lr_final_ratio: float = 0.01
     weight_decay: float = 0.0
     seed: int = 0
     augment: bool = True  # Y-Net's x8 rotations/flips
@@ -105,6 +110,9 @@ TRAIN_DATASETS: dict[str, str] = {
     "ind": "ind",
     "synthetic": "synthetic",
 }
+
+#: Learning-rate schedules (`DiLongTrainConfig.lr_schedule`).
+LR_SCHEDULES = ("constant", "cosine")
 
 #: Presets: model/crop/optimiser sizes. ``cpu`` was chosen by the measured trade-off in the README.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -204,6 +212,13 @@ def check_config(config: DiLongTrainConfig) -> None:
         raise ValueError(f"seed (--seed) must be a whole number of at least 0, got {config.seed!r}")
     if not isinstance(config.lr, (int, float)) or not math.isfinite(config.lr) or config.lr <= 0:
         raise ValueError(f"lr (--lr) must be a finite number above 0, got {config.lr!r}")
+    if config.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(
+            f"lr_schedule (--lr-schedule) must be one of {list(LR_SCHEDULES)}, got {config.lr_schedule!r}"
+        )
+    ratio = config.lr_final_ratio
+    if not isinstance(ratio, (int, float)) or not math.isfinite(ratio) or not 0 <= ratio <= 1:
+        raise ValueError(f"lr_final_ratio must be a number in [0, 1], got {ratio!r}")
     wd = config.weight_decay
     if not isinstance(wd, (int, float)) or not math.isfinite(wd) or wd < 0:
         raise ValueError(f"weight_decay must be a finite number of at least 0, got {wd!r}")
@@ -251,7 +266,8 @@ def effective_settings(train_config: dict[str, Any]) -> dict[str, Any]:
     the full model (`DiLongConfig`, lengths aside) and crop in place of the preset and override
     dicts. Two configs that differ only in how they say the same thing compare equal."""
     config = stored_train_config(train_config)
-    out = {k: v for k, v in train_config.items() if k not in ("preset", "model", "crop")}
+    # from the dataclass, so a config stored before a field was added reads as that field's default
+    out = {k: v for k, v in config.to_dict().items() if k not in ("preset", "model", "crop")}
     out["model"] = dataclasses.asdict(model_config(config, obs_len=1, pred_len=2))
     out["crop"] = dataclasses.asdict(crop_spec(config))
     return _plain(out)
@@ -645,6 +661,17 @@ def scene_maps(config: DiLongTrainConfig, root: DataRoot) -> SceneMaps:
     return SceneMaps.from_catalog(root)
 
 
+def learning_rate(config: DiLongTrainConfig, step: int, total_steps: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) of ``total_steps`` (`LR_SCHEDULES`).
+
+    A function of the step alone, so a resumed run sets the same rates as an uninterrupted one.
+    """
+    if config.lr_schedule == "constant" or total_steps <= 1:
+        return config.lr
+    final = config.lr * config.lr_final_ratio
+    return final + 0.5 * (config.lr - final) * (1.0 + math.cos(math.pi * step / (total_steps - 1)))
+
+
 def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 1]).permutation(n)
 
@@ -737,13 +764,18 @@ def train_dilong(
         order = _epoch_order(len(train_w), config.seed, epoch)
         batches = [order[i : i + config.batch_size] for i in range(0, len(order), config.batch_size)]
         batches = batches[rank::world]
+        steps_per_epoch = len(batches)  # the same every epoch: the windows and batch size are fixed
         model.train()
         sums: dict[str, float] = {}
         t0 = time.perf_counter()
         bar = tqdm(
             batches, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not show, unit="batch", leave=False
         )
-        for idx in bar:
+        for i, idx in enumerate(bar):
+            for group in optim.param_groups:
+                group["lr"] = learning_rate(
+                    config, epoch * steps_per_epoch + i, config.epochs * steps_per_epoch
+                )
             batch = train_ds.batch(idx)
             batch = {k: v.to(config.device) if torch.is_tensor(v) else v for k, v in batch.items()}
             total, terms = model(batch)
@@ -853,6 +885,13 @@ def _previous_run(
         raise ValueError(
             f"--resume: the run in {out} was trained with {details}; resume it with its own settings "
             f"(only {', '.join(RESUMABLE_DIFFERENCES)} may change) or train into another --out"
+        )
+    if now.get("lr_schedule") != "constant" and saved.get("epochs") != now.get("epochs"):
+        raise ValueError(
+            f"--resume: the run in {out} decays its learning rate over {saved.get('epochs')} epochs "
+            f"({now.get('lr_schedule')} schedule), so it cannot be resumed with --epochs "
+            f"{now.get('epochs')}: pass --epochs {saved.get('epochs')}, or train a longer run into "
+            "another --out"
         )
     if payload is not None and payload["epoch"] + 1 > config.epochs:
         raise ValueError(
