@@ -41,6 +41,7 @@ from benchmarks.sweeps import (
     run_jobs,
     score,
     scoring,
+    spread,
     sweep_payload,
     sweep_setup,
     training_job,
@@ -250,12 +251,22 @@ def plot(records: list[dict[str, Any]], path: Path, samples: int, title: str = "
         for ax, metric in zip(axes, ("ade", "fde"), strict=True):
             ax.errorbar(xs, [r[metric] for r in rows], yerr=[r[f"{metric}_std"] for r in rows],
                         marker="o", capsize=3, label=method)  # fmt: skip
+    processed = sorted({r["horizon_s"] for r in records if r.get("windows") == "sdd-processed"})
+    raw = sorted({r["horizon_s"] for r in records if r.get("windows") != "sdd-processed"})
     for ax, metric in zip(axes, ("ADE", "FDE"), strict=True):
         ax.set_xlabel("prediction horizon t_f (s)")
         ax.set_ylabel(f"{metric}, best of {samples} ({unit})")
         ax.set_title(f"{metric} vs prediction horizon")
         ax.grid(alpha=0.3)
-    axes[0].legend()
+        if processed and raw and max(processed) < min(raw):
+            # the points either side rest on other windows (and far fewer beyond): not one curve
+            split = (max(processed) + min(raw)) / 2
+            ax.axvline(split, color="grey", linestyle=":", linewidth=1)
+            ax.text(split, 0.98, " raw tracks, few windows ", transform=ax.get_xaxis_transform(),
+                    ha="left", va="top", fontsize=7, color="grey")  # fmt: skip
+            ax.text(split, 0.98, " Y-Net windows ", transform=ax.get_xaxis_transform(), ha="right",
+                    va="top", fontsize=7, color="grey")  # fmt: skip
+    axes[0].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
@@ -291,13 +302,14 @@ def main(argv: list[str] | None = None) -> int:
         data=f"{data}; {OBS_LEN} s observed at 1 fps, windows cut from scenes every {args.stride} s",
         differs_from_paper="the paper uses inD and its full 500-epoch training; here "
         f"{dataset} with the cpu preset for {budget.epochs} epochs per horizon, each horizon scored on "
-        "its own windows (beyond 30 s on SDD only the longer raw tracks), std over sampling seeds only",
+        f"its own windows (beyond 30 s on SDD only the longer raw tracks), {spread(args.training_seeds)}",
         records=records,
         **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, args.out / f"{NAME}.png", budget.samples,
-         title=f"{dataset}, cpu preset, {budget.epochs} epochs per horizon")  # fmt: skip
+         title=f"{dataset}, cpu preset, {budget.epochs} epochs per horizon, "
+               f"{spread(args.training_seeds)}")  # fmt: skip
     publish(args.out, NAME, payload, markdown(payload))
     return report_failures(NAME, failed)
 

@@ -234,6 +234,7 @@ def sweep_payload(name: str, args, dataset: str, budget: SweepBudget, **fields: 
 
     return {"benchmark": name, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
             "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
+            "training_seeds": getattr(args, "training_seeds", 1),
             "plots": [f"{name}.png"], **fields}  # fmt: skip
 
 
@@ -350,8 +351,8 @@ def pool_training_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
             continue
         out[key] = float(np.mean(values))
         out[f"{key}_std"] = float(np.std(values, ddof=1))
-    keep = ("seed", "checkpoint", "temperature", "ade", "fde", "kde_nll", "miss_rate", "epochs", "best_epoch",
-            "train_seconds", "last_quarter_gain", "plateaued")  # fmt: skip
+    keep = ("seed", "checkpoint", "temperature", "calibration", "ade", "fde", "kde_nll", "miss_rate", "epochs",
+            "best_epoch", "train_seconds", "last_quarter_gain", "plateaued")  # fmt: skip
     out["per_seed"] = [{k: r[k] for k in keep if k in r} for r in records]
     if all("best_epoch" in r for r in records):
         gains = [r["last_quarter_gain"] for r in records if r.get("last_quarter_gain") is not None]
@@ -361,6 +362,13 @@ def pool_training_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
                    plateaued=all(r.get("plateaued") for r in records))  # fmt: skip
     out.update(training_seeds=len(records), spread="training seeds")
     return out
+
+
+def spread(training_seeds: int) -> str:
+    """What a sweep's Di-Long error bars are, in words."""
+    if training_seeds > 1:
+        return f"{training_seeds} training seeds a point, Di-Long's std across them"
+    return "one training seed a point, std over sampling seeds only"
 
 
 def convergence_cell(record: dict[str, Any]) -> str:

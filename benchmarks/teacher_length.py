@@ -35,6 +35,7 @@ from benchmarks.sweeps import (
     run_jobs,
     score,
     scoring,
+    spread,
     sweep_payload,
     sweep_setup,
     training_job,
@@ -249,14 +250,15 @@ def main(argv: list[str] | None = None) -> int:
         data=data,
         differs_from_paper="the paper uses inD and 500 epochs; here "
         f"{dataset} with the cpu preset for {budget.epochs} epochs per anchor; t_p + t_a ends at "
-        f"{OBS_S + max(anchors)} s because t_a < t_f; std over sampling seeds only",
+        f"{OBS_S + max(anchors)} s because t_a < t_f; {spread(args.training_seeds)}",
         records=records,
         references=references,
         **({"failed_jobs": {job: str(why) for job, why in failed.items()}} if failed else {}),
     )
     args.out.mkdir(parents=True, exist_ok=True)
     plot(records, references, args.out / f"{NAME}.png", budget.samples,
-         title=f"{dataset} long term, cpu preset, {budget.epochs} epochs per anchor")  # fmt: skip
+         title=f"{dataset} long term, cpu preset, {budget.epochs} epochs per anchor, "
+               f"{spread(args.training_seeds)}")  # fmt: skip
     publish(args.out, NAME, payload, markdown(payload))
     return report_failures(NAME, failed)
 

@@ -83,6 +83,15 @@ CANDIDATES: dict[str, Candidate] = {
         "learning rate decayed along a cosine to 1 % by the last epoch (constant before)",
         train={"lr_schedule": "cosine"},
     ),
+    "cpu-cosine-wide": Candidate(
+        "+ the U-Net at Y-Net's widths (twice the preset's channels)",
+        model={
+            "unet_encoder": [32, 32, 64, 64, 64],
+            "unet_decoder": [64, 64, 64, 32, 32],
+            "unet_centre": 128,
+        },
+        train={"lr_schedule": "cosine"},
+    ),
     "cpu-cosine-64": Candidate(
         "+ 64 x 64 cells at 1 m (the same 64 m of map, twice as fine), heatmap sigma 4 cells (4 m)",
         model={"sigma": 4.0},

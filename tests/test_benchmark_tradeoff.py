@@ -32,18 +32,23 @@ def test_convergence_compares_the_last_quarter_with_the_best_before(tmp_path: Pa
 def test_quick_run_scores_times_and_draws_every_candidate(tmp_path: Path, cache_dir: Path) -> None:
     out = tmp_path / "out"
     argv = ["--quick", "--quiet", "--out", str(out), "--candidates", "cpu", "cpu-goal", "--repeats", "2"]
-    assert tradeoff.main(argv) == 0
+    assert tradeoff.main([*argv, "--training-seeds", "2"]) == 0
     payload = json.loads((out / "tradeoff.json").read_text())
     records = {r["candidate"]: r for r in payload["records"]}
     assert list(records) == ["shipped", "cpu", "cpu-goal"]  # the shipped one is calibrated on SDD only
-    assert records["cpu-goal"]["calibration"]["split"] == "val"
+    assert all(s["calibration"]["split"] == "val" for s in records["cpu-goal"]["per_seed"])
     assert records["shipped"]["latency"]["ratio_to_shipped"] == 1.0
     for name in ("cpu", "cpu-goal"):
         r = records[name]
         assert r["epochs"] == 1 and r["fde"] > 0 and r["latency"]["repeats"] == 2
         assert r["model"] == tradeoff.CANDIDATES[name].model
+        assert r["training_seeds"] == 2 and [s["seed"] for s in r["per_seed"]] == [0, 1]
+        assert r["fde"] == pytest.approx(sum(s["fde"] for s in r["per_seed"]) / 2)
+    assert "2 training seeds" in (out / "tradeoff.md").read_text()
     assert (out / "tradeoff.png").stat().st_size > 0
     table = (out / "tradeoff.md").read_text()
     assert "| cpu-goal " in table and "vs shipped" in table
-    # a rerun finds the trainings done (job records) and only scores again
+    # a rerun finds the trainings done (job records) and only scores again; one seed: seed 0's runs
     assert tradeoff.main(argv) == 0
+    records = {r["candidate"]: r for r in json.loads((out / "tradeoff.json").read_text())["records"]}
+    assert records["cpu-goal"]["calibration"]["split"] == "val" and "per_seed" not in records["cpu-goal"]
