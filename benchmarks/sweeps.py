@@ -351,8 +351,8 @@ def pool_training_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
             continue
         out[key] = float(np.mean(values))
         out[f"{key}_std"] = float(np.std(values, ddof=1))
-    keep = ("seed", "checkpoint", "temperature", "calibration", "ade", "fde", "kde_nll", "miss_rate", "epochs",
-            "best_epoch", "train_seconds", "last_quarter_gain", "plateaued")  # fmt: skip
+    keep = ("seed", "checkpoint", "temperature", "calibration", "ade", "fde", "kde_nll", "miss_rate",
+            "epochs", "best_epoch", "train_seconds", "last_quarter_gain", "plateaued")  # fmt: skip
     out["per_seed"] = [{k: r[k] for k in keep if k in r} for r in records]
     if all("best_epoch" in r for r in records):
         gains = [r["last_quarter_gain"] for r in records if r.get("last_quarter_gain") is not None]
