@@ -99,7 +99,7 @@ def jobs(
 ) -> list[Job]:
     """The sweep's jobs: per horizon the baselines' scorings, then per training seed Di-Long's
     training and scoring."""
-    planned = []
+    planned, trainings = [], []
     for horizon in horizons:
         windows_of, train_dataset = sources(dataset, horizon)
         if windows_of == "sdd-processed":
@@ -124,10 +124,13 @@ def jobs(
             train = training_job(f"{horizon} s: dilong training{tag}",
                                  runs / f"horizon_{horizon}s{tag.replace(' ', '-')}", train_dataset,
                                  budget, data_root, window=window, crop=crop, seed=seed)  # fmt: skip
-            planned.append(train)
-            planned.append(Job(f"{horizon} s: dilong{tag}", f"{MODULE}:score_dilong", {"crop": crop, **where},
-                               Resources.for_device(budget.threads, "cpu"), after=(train.name,),
-                               permanent=SETUP_ERRORS))  # fmt: skip
+            scoring_job = Job(f"{horizon} s: dilong{tag}", f"{MODULE}:score_dilong", {"crop": crop, **where},
+                              Resources.for_device(budget.threads, "cpu"), after=(train.name,),
+                              permanent=SETUP_ERRORS)  # fmt: skip
+            trainings.append((seed, [train, scoring_job]))
+    # every horizon's seed 0 first, then seed 1 ...: a sweep stopped early has whole curves of fewer seeds
+    for _, pair in sorted(trainings, key=lambda item: item[0]):
+        planned += pair
     return planned
 
 

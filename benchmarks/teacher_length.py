@@ -112,8 +112,9 @@ def jobs(
     planned = []
     points = [(f"anchor {a} s", f"anchor_{a}s", {"anchor": a, "distillation": "full"}) for a in anchors]
     points.append(("no distillation", "no_distillation", {"distillation": "none"}))
-    for name, folder, model in points:
-        for seed in range(training_seeds):
+    # every point's seed 0 first, then seed 1 ...: a sweep stopped early has whole curves of fewer seeds
+    for seed in range(training_seeds):
+        for name, folder, model in points:
             seeded, tag = _seeded(name, seed), "" if seed == 0 else f"-s{seed}"
             train = training_job(f"{seeded}: training", runs / f"{folder}{tag}", train_dataset, budget,
                                  data_root, model=model, seed=seed)  # fmt: skip
