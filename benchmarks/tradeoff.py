@@ -133,9 +133,11 @@ def run(
     threads: int,
     progress: bool = True,
     runner: Any = None,
-    training_seeds: int = 1,
+    training_seeds: int | dict[str, int] = 1,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """(one record per candidate plus the shipped checkpoint's, failed trainings by job name).
+
+    ``training_seeds``: seeds per candidate, one number for all or one per name (1 where absent).
 
     A candidate trained with several seeds is one record (`pool_training_seeds`: the mean and
     the std across seeds, each seed in ``per_seed``); its first seed is the one timed.
@@ -148,11 +150,14 @@ def run(
     from predictors.evaluation import EvalConfig, load_eval_windows
     from predictors.registry import make_predictor
 
+    def seeds_of(name: str) -> int:
+        return training_seeds.get(name, 1) if isinstance(training_seeds, dict) else training_seeds
+
     train_set = "sdd" if dataset == "sdd" else "synthetic"
     jobs = [training_job(f"train:{folder}", runs / folder, train_set, budget, data_root,
                          model=CANDIDATES[n].model, crop=CANDIDATES[n].crop, seed=seed,
                          train=CANDIDATES[n].train or None)
-            for n in names for seed, folder in _seed_folders(n, training_seeds)]  # fmt: skip
+            for n in names for seed, folder in _seed_folders(n, seeds_of(n))]  # fmt: skip
     grid = run_jobs(jobs, runs, runner, progress, "trade-off trainings")
     torch.set_num_threads(threads)
     checkpoints = {"shipped": Path(DEFAULT_CHECKPOINT)}
@@ -162,7 +167,7 @@ def run(
         checkpoints["shipped before"] = before
     trained: dict[str, list[str]] = {}  # candidate -> the run folders of its finished seeds
     for n in names:
-        for _, folder in _seed_folders(n, training_seeds):
+        for _, folder in _seed_folders(n, seeds_of(n)):
             if f"train:{folder}" in grid.results:
                 checkpoints[folder] = runs / folder / "calibrated.pt"
                 calibrations[folder] = calibrated(runs / folder / "best.pt", checkpoints[folder], budget,
@@ -188,7 +193,7 @@ def run(
         c = CANDIDATES[n]
         per_seed = [{**scores[f], "seed": seed, "calibration": calibrations[f],
                      **convergence(runs / f / "metrics.csv")}
-                    for seed, f in _seed_folders(n, training_seeds) if f in folders]  # fmt: skip
+                    for seed, f in _seed_folders(n, seeds_of(n)) if f in folders]  # fmt: skip
         record = pool_training_seeds(per_seed)
         record.update({"candidate": n, "change": c.change, "model": c.model, "crop": c.crop, "train": c.train,
                        "timed": folders[0]})  # fmt: skip
@@ -206,6 +211,18 @@ def run(
     return records, grid.failed
 
 
+def _candidate(text: str) -> tuple[str, int | None]:
+    """``NAME`` or ``NAME:SEEDS`` of --candidates, checked (argparse's error on a bad one)."""
+    name, _, count = text.partition(":")
+    if name not in CANDIDATES:
+        raise argparse.ArgumentTypeError(f"unknown candidate {name!r}; known: {', '.join(CANDIDATES)}")
+    if not count:
+        return name, None
+    if not count.isdigit() or int(count) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: SEEDS after the colon must be a whole number >= 1")
+    return name, int(count)
+
+
 def _seed_folders(name: str, training_seeds: int) -> list[tuple[int, str]]:
     """(training seed, run folder) of a candidate: seed 0 in ``name`` (the one-seed study's), then
     ``name-s1`` ..."""
@@ -216,8 +233,9 @@ def markdown(payload: dict[str, Any]) -> str:
     """The trade-off table: accuracy, training, latency and convergence per candidate."""
     unit = payload["records"][0].get("unit", "px")
     seeds = payload.get("training_seeds", 1)
-    spread = (f"candidates: mean +- std over {seeds} training seeds, each scored over {payload['seeds']} "
-              "sampling seeds; the shipped rows: over sampling seeds" if seeds > 1 else
+    spread = (f"a candidate of 2+ training seeds: mean +- std across them (T: each seed's), each scored over "
+              f"{payload['seeds']} sampling seeds; one seed and the shipped rows: mean +- std over sampling "
+              "seeds" if seeds > 1 else
               f"mean +- std over {payload['seeds']} sampling seeds of one training seed")  # fmt: skip
     head = (f"**Di-Long candidates on {payload['dataset']} long-term test** (best of {payload['samples']}; "
             f"{unit}; {spread}; latency: "
@@ -234,10 +252,11 @@ def markdown(payload: dict[str, Any]) -> str:
         lat = r["latency"]
         conv = convergence_cell(r)
         temperature = ", ".join(f"{x['temperature']:g}" for x in r.get("per_seed") or [r])
-        rows.append([r["candidate"], r["change"], temperature, pm(r, "ade"), pm(r, "fde"),
+        trained_seeds = str(r.get("training_seeds", 1)) if "epochs" in r else "-"
+        rows.append([r["candidate"], r["change"], trained_seeds, temperature, pm(r, "ade"), pm(r, "fde"),
                      pm(r, "kde_nll"), pm(r, "miss_rate"), f"{lat['median_ms']:.1f} ({lat['min_ms']:.1f}) ms",
                      f"{lat['ratio_to_shipped']:.2f}x", conv])  # fmt: skip
-    cols = ["candidate", "what changes", "T", "ADE", "FDE", "KDE-NLL", "miss rate", "latency",
+    cols = ["candidate", "what changes", "seeds", "T", "ADE", "FDE", "KDE-NLL", "miss rate", "latency",
             "vs shipped", "epochs (best), training wall, last-quarter val gain"]  # fmt: skip
     return head + format_table(cols, rows, markdown=True) + "\n"
 
@@ -269,11 +288,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_io_arguments(parser)
     add_backend_arguments(parser)
-    parser.add_argument("--candidates", nargs="+", choices=sorted(CANDIDATES), default=list(CANDIDATES))
+    parser.add_argument(
+        "--candidates", nargs="+", type=_candidate, default=[(n, None) for n in CANDIDATES],
+        metavar="NAME[:SEEDS]", help="candidates, each with its own number of training seeds if given "
+        f"(default --training-seeds); names: {', '.join(CANDIDATES)}",
+    )  # fmt: skip
     parser.add_argument("--epochs", type=int, default=100, help="training epochs per candidate")
     parser.add_argument("--seeds", type=int, default=3, help="sampling seeds of the test scores")
     parser.add_argument("--training-seeds", type=int, default=1,
-                        help="training seeds per candidate (2+: mean and std across them)")  # fmt: skip
+                        help="training seeds of a candidate named without :SEEDS (2+: mean and std across "
+                        "them)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each training job")
     parser.add_argument("--repeats", type=int, default=30, help="interleaved latency rounds")
     parser.add_argument("--latency-threads", type=int, default=2, help="torch threads while timing")
@@ -301,16 +325,21 @@ def main(argv: list[str] | None = None) -> int:
     runs = (
         args.runs if args.runs is not None else args.out / "runs"
     ) / f"{NAME}-{'quick' if args.quick else dataset}"
-    records, failed = run(args.candidates, budget, dataset, data_root, runs, args.repeats,
+    names = list(dict.fromkeys(n for n, _ in args.candidates))
+    if len(names) < len(args.candidates):
+        parser.error("--candidates names a candidate twice")
+    seeds = {n: k if k is not None else args.training_seeds for n, k in args.candidates}
+    records, failed = run(names, budget, dataset, data_root, runs, args.repeats,
                           args.latency_threads, progress=not args.quiet, runner=runner,
-                          training_seeds=args.training_seeds)  # fmt: skip
+                          training_seeds=seeds)  # fmt: skip
     data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"
     differs = (f"the paper trains 500 epochs at 256 x 256 on a GPU; here {budget.epochs} epochs of the cpu "
-               f"preset's variants on 2 CPU cores, {args.training_seeds} training seed(s) each")  # fmt: skip
+               "preset's variants on 2 CPU cores, "
+               + ", ".join(f"{n} {k} training seed{'s' * (k > 1)}" for n, k in seeds.items()))  # fmt: skip
     payload = {"benchmark": NAME, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
                "data": data, "differs_from_paper": differs,
                "samples": budget.samples, "seeds": budget.seeds, "epochs": budget.epochs,
-               "training_seeds": args.training_seeds,
+               "training_seeds": max(seeds.values()),
                "repeats": args.repeats, "latency_threads": args.latency_threads,
                "plateau_gain": PLATEAU_GAIN, "records": records, "plots": [f"{NAME}.png"],
                **({"failed_jobs": {j: str(w) for j, w in failed.items()}} if failed else {})}  # fmt: skip

@@ -44,7 +44,16 @@ def test_quick_run_scores_times_and_draws_every_candidate(tmp_path: Path, cache_
         assert r["model"] == tradeoff.CANDIDATES[name].model
         assert r["training_seeds"] == 2 and [s["seed"] for s in r["per_seed"]] == [0, 1]
         assert r["fde"] == pytest.approx(sum(s["fde"] for s in r["per_seed"]) / 2)
-    assert "2 training seeds" in (out / "tradeoff.md").read_text()
+    assert "2+ training seeds" in (out / "tradeoff.md").read_text()
+    # seeds per candidate: cpu keeps its two, cpu-goal is its seed 0 alone
+    mixed = [*argv[:4], "--candidates", "cpu:2", "cpu-goal", "--repeats", "2"]
+    assert tradeoff.main(mixed) == 0
+    records = {r["candidate"]: r for r in json.loads((out / "tradeoff.json").read_text())["records"]}
+    assert records["cpu"]["training_seeds"] == 2 and records["cpu-goal"]["training_seeds"] == 1
+    assert (
+        "cpu 2 training seeds, cpu-goal 1 training seed"
+        in json.loads((out / "tradeoff.json").read_text())["differs_from_paper"]
+    )
     assert (out / "tradeoff.png").stat().st_size > 0
     table = (out / "tradeoff.md").read_text()
     assert "| cpu-goal " in table and "vs shipped" in table
@@ -52,3 +61,12 @@ def test_quick_run_scores_times_and_draws_every_candidate(tmp_path: Path, cache_
     assert tradeoff.main(argv) == 0
     records = {r["candidate"]: r for r in json.loads((out / "tradeoff.json").read_text())["records"]}
     assert records["cpu-goal"]["calibration"]["split"] == "val" and "per_seed" not in records["cpu-goal"]
+
+
+@pytest.mark.parametrize(
+    ("candidate", "message"), [("cpu:0", "whole number >= 1"), ("nope", "unknown candidate")]
+)
+def test_bad_candidates_are_named(candidate: str, message: str, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        tradeoff.main(["--quick", "--candidates", candidate])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
