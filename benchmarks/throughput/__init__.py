@@ -54,13 +54,15 @@ NAME = "throughput"
 PHASES = ("env", "vec_env", "latency", "training", "learn")
 SAMPLES = 20  # forecast samples per agent (the env's forecast.samples)
 HORIZON_S = 30  # long-term protocol: 30 steps at 1 fps
-#: (case, predictor, cached) of the single-process env runs; the first is every case's baseline.
+#: (case, predictor, cached, mode) of the single-process env runs; the first is every case's
+#: baseline. "dilong reactive": pedestrians avoid the robot, so no forecast can come from a cache.
 ENV_CASES = (
-    ("none", "none", False),
-    ("cv online", "cv", False),
-    ("oracle online", "oracle", False),
-    ("cv cached", "cv", True),
-    ("dilong online", "dilong", False),
+    ("none", "none", False, "replay"),
+    ("cv online", "cv", False, "replay"),
+    ("oracle online", "oracle", False, "replay"),
+    ("cv cached", "cv", True, "replay"),
+    ("dilong online", "dilong", False, "replay"),
+    ("dilong reactive", "dilong", False, "reactive"),
 )
 LATENCY_BASELINE = "cv-sampled"
 #: Timed in this order (the baseline first, so every row's ratio is known when it is measured).
@@ -86,6 +88,7 @@ TARGETS: dict[str, dict[Any, Target]] = {
     "env": {
         "cv online": Target(">=", 2000.0, "steps/s"),
         "cv cached": Target(">=", 3000.0, "steps/s"),
+        "dilong reactive": Target(">=", 150.0, "steps/s"),  # online Di-Long, ~20 pedestrians
     },
     "learn": {
         "16 envs, worker processes": Target(">=", 1000.0, "steps/s"),  # PPO, one worker a core
@@ -155,9 +158,9 @@ def run_env(
 ) -> dict:
     """Single-process env steps/s per case, relative to ``none``."""
     cases = []
-    for case, predictor, cached in ENV_CASES:
+    for case, predictor, cached, mode in ENV_CASES:
         if predictor == "dilong" and not dilong:
-            say(f"{case:14s} skipped (no Di-Long checkpoint)")
+            say(f"{case:15s} skipped (no Di-Long checkpoint)")
             bar.update()
             continue
         steps, warmup = (
@@ -167,9 +170,9 @@ def run_env(
         )
         bar.set_postfix_str(f"env {case}")
         kwargs = {"checkpoint": checkpoint} if predictor == "dilong" and checkpoint else None
-        config = env_config(scene, data_root, predictor, cached, cache_dir, kwargs)
+        config = env_config(scene, data_root, predictor, cached, cache_dir, kwargs, mode=mode)
         r = single_process(config, steps, warmup=warmup)
-        entry = {"case": case, "predictor": predictor, "cached": cached, "steps": steps, **r}
+        entry = {"case": case, "predictor": predictor, "cached": cached, "mode": mode, "steps": steps, **r}
         base = cases[0]["steps_per_s"] if cases else r["steps_per_s"]
         entry["ratio"] = r["steps_per_s"] / base
         if case in TARGETS["env"]:
@@ -183,7 +186,7 @@ def run_env(
 def _env_line(e: dict) -> str:
     extra = f"; target >= {e['target']['value']:.0f}: {verdict(e['target']['met'])}" if "target" in e else ""
     return (
-        f"{e['case']:14s} {e['steps_per_s']:7.0f} steps/s  ({e['ratio']:.2f}x none{extra})  "
+        f"{e['case']:15s} {e['steps_per_s']:7.0f} steps/s  ({e['ratio']:.2f}x none{extra})  "
         f"{e['us_per_step']:.0f} us/step, {e['mean_agents_present']:.1f} agents present"
     )
 

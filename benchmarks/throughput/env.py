@@ -21,11 +21,14 @@ def env_config(
     cached: bool,
     cache_dir: str,
     predictor_kwargs: dict[str, Any] | None = None,
+    mode: str = "replay",
 ) -> dict:
-    """The env config of one case: ``predictor`` online or (``cached``) from the forecast cache."""
+    """The env config of one case: ``predictor`` online or (``cached``) from the forecast cache,
+    pedestrians replayed or (``mode="reactive"``) avoiding the robot."""
     config: dict[str, Any] = {
         "scene": scene,
         "data_root": data_root,
+        "mode": mode,
         "predictor": predictor,
         "forecast": {"cache": cached, "cache_dir": cache_dir},
         "episode": {"terminate_on_collision": False, "min_track_duration": 5.0},
