@@ -763,8 +763,10 @@ def train_dilong(
         train_ds.set_epoch(epoch)
         order = _epoch_order(len(train_w), config.seed, epoch)
         batches = [order[i : i + config.batch_size] for i in range(0, len(order), config.batch_size)]
+        # the same on every rank and every epoch (fixed windows and batch size), so under DDP all
+        # replicas step with the same rate
+        steps_per_epoch = -(-len(batches) // world)
         batches = batches[rank::world]
-        steps_per_epoch = len(batches)  # the same every epoch: the windows and batch size are fixed
         model.train()
         sums: dict[str, float] = {}
         t0 = time.perf_counter()
