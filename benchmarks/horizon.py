@@ -265,10 +265,10 @@ def plot(records: list[dict[str, Any]], path: Path, samples: int, title: str = "
             # the points either side rest on other windows (and far fewer beyond): not one curve
             split = (max(processed) + min(raw)) / 2
             ax.axvline(split, color="grey", linestyle=":", linewidth=1)
-            ax.text(split, 0.98, " raw tracks, few windows ", transform=ax.get_xaxis_transform(),
-                    ha="left", va="top", fontsize=7, color="grey")  # fmt: skip
-            ax.text(split, 0.98, " Y-Net windows ", transform=ax.get_xaxis_transform(), ha="right",
-                    va="top", fontsize=7, color="grey")  # fmt: skip
+            ax.text(split, 0.02, " raw tracks, few windows ", transform=ax.get_xaxis_transform(),
+                    ha="left", va="bottom", fontsize=7, color="grey")  # fmt: skip
+            ax.text(split, 0.02, " Y-Net windows ", transform=ax.get_xaxis_transform(), ha="right",
+                    va="bottom", fontsize=7, color="grey")  # fmt: skip
     axes[0].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
