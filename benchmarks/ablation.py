@@ -197,8 +197,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     check_budget_args(parser, args)
-    if args.training_seeds < 1:
-        parser.error(f"--training-seeds must be at least 1, got {args.training_seeds}")
     runner = runner_from_args(parser, args)
     data_root = DataRoot.resolve(args.data_root).config_value
     if args.quick:

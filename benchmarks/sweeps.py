@@ -239,11 +239,11 @@ def sweep_payload(name: str, args, dataset: str, budget: SweepBudget, **fields: 
 
 
 def check_budget_args(parser, args) -> None:
-    """``parser.error`` for a sweep's --epochs, --seeds or --threads below 1."""
+    """``parser.error`` for a sweep's --epochs, --seeds, --threads or --training-seeds below 1."""
     for name in ("epochs", "seeds", "threads", "training_seeds"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
-            parser.error(f"--{name} must be at least 1, got {value}")
+            parser.error(f"--{name.replace('_', '-')} must be at least 1, got {value}")
 
 
 def cap(windows: Windows, limit: int | None) -> Windows:

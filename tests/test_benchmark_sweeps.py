@@ -139,3 +139,11 @@ def test_teacher_length_rejects_an_anchor_past_the_horizon(capsys: pytest.Captur
     with pytest.raises(SystemExit):
         teacher_length.main(["--anchors", "30"])
     assert "--anchors must lie in [0, 30)" in capsys.readouterr().err
+
+
+def test_sweeps_refuse_zero_training_seeds_by_flag(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        horizon.main(["--quick", "--training-seeds", "0"])
+    assert (
+        exit_info.value.code == 2 and "--training-seeds must be at least 1, got 0" in capsys.readouterr().err
+    )
