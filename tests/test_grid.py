@@ -227,12 +227,21 @@ def test_a_sweep_on_ray_writes_the_local_runners_json(tmp_path: Path, ray_addres
     out, runs = tmp_path / "out", tmp_path / "runs"
     argv = ["--quick", "--quiet", "--out", str(out), "--runs", str(runs)]
     assert horizon.main(argv) == 0
-    local = (out / "horizon.json").read_bytes()
+    local = json.loads((out / "horizon.json").read_text())
     shutil.rmtree(out)
     shutil.rmtree(runs)
     assert horizon.main([*argv, "--backend", "ray", "--address", ray_address]) == 0
-    assert (out / "horizon.json").read_bytes() == local
+    on_ray = json.loads((out / "horizon.json").read_text())
+    # the same results to the last digit; only the wall time each training took may differ
+    assert _without_wall_time(on_ray) == _without_wall_time(local)
     assert len(list((runs / "horizon-quick" / "jobs").glob("*.json"))) == 10
+
+
+def _without_wall_time(payload: dict) -> dict:
+    """A sweep's payload without what a rerun cannot repeat: training wall seconds (and the checksum
+    over them)."""
+    records = [{k: v for k, v in r.items() if k != "train_seconds"} for r in payload["records"]]
+    return {**{k: v for k, v in payload.items() if k not in ("sha256", "records")}, "records": records}
 
 
 def test_a_sweep_reports_a_failed_job_keeps_the_rest_and_reruns_only_it(tmp_path: Path, cache_dir) -> None:
