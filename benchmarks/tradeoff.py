@@ -20,12 +20,13 @@ above a finished run's trains it further), and is then
 
 The training wall time is the sum of the epochs' seconds in ``metrics.csv`` (the training
 passes; validation, a few per cent more, is not in it; other jobs sharing the cores slow it).
-``--training-seeds N`` trains every candidate with seeds 0..N-1 (seed 0 in ``<runs>/<name>``,
-the others in ``<name>-s<k>``) and reports the mean and the std across them: one seed of this
-preset spreads by more than most candidates differ. ``--quick`` trains tiny models on the embedded
+``--candidates NAME:N`` (or ``--training-seeds N`` for the candidates named without a count)
+trains a candidate with seeds 0..N-1 (seed 0 in ``<runs>/<name>``, the others in
+``<name>-s<k>``) and reports the mean and the std across them: one seed of this preset spreads
+by more than most candidates differ. ``--quick`` trains tiny models on the embedded
 plaza for a few seconds (CI); its numbers mean nothing.
 
-    python -m benchmarks.tradeoff [--candidates cpu cpu-goal ...] [--epochs 100] [--runs DIR]
+    python -m benchmarks.tradeoff [--candidates cpu:3 cpu-goal ...] [--epochs 100] [--runs DIR]
         [--repeats 30] [--latency-threads 2] [--backend ray]
 """
 
