@@ -41,9 +41,11 @@ from benchmarks.sweeps import (
     run_jobs,
     score,
     scoring,
+    seeded,
     spread,
     sweep_payload,
     sweep_setup,
+    temperatures_cell,
     training_job,
 )
 from predictors.tables import format_table
@@ -79,11 +81,11 @@ def run(
     planned = jobs(dataset, horizons, budget, data_root, runs, stride, with_dilong, training_seeds)
     grid = run_jobs(planned, runs, runner, progress, "horizon sweep")
     scored = [grid.results[j.name] for j in planned if j.fn.startswith(MODULE) and j.name in grid.results]
-    records: list[dict[str, Any]] = []
+    by_point: dict[tuple, list[dict[str, Any]]] = {}  # (horizon, method) -> its records, in plan order
     for record in scored:
-        same = [r for r in scored if (r["horizon_s"], r["method"]) == (record["horizon_s"], record["method"])]
-        if record is same[0]:
-            records.append(pool_training_seeds(same) if record["method"] == "dilong" else record)
+        by_point.setdefault((record["horizon_s"], record["method"]), []).append(record)
+    records = [pool_training_seeds(same) if method == "dilong" else same[0]
+               for (_, method), same in by_point.items()]  # fmt: skip
     return records, grid.failed
 
 
@@ -120,12 +122,12 @@ def jobs(
             continue
         crop = {"meters_per_cell": BASE_METERS_PER_CELL * max(horizon, 30) / 30}
         for seed in range(training_seeds):
-            tag = "" if seed == 0 else f" s{seed}"  # seed 0 keeps the names of the one-seed sweep
-            train = training_job(f"{horizon} s: dilong training{tag}",
-                                 runs / f"horizon_{horizon}s{tag.replace(' ', '-')}", train_dataset,
+            train = training_job(seeded(f"{horizon} s: dilong training", seed),
+                                 runs / seeded(f"horizon_{horizon}s", seed, "-"), train_dataset,
                                  budget, data_root, window=window, crop=crop, seed=seed)  # fmt: skip
-            scoring_job = Job(f"{horizon} s: dilong{tag}", f"{MODULE}:score_dilong", {"crop": crop, **where},
-                              Resources.for_device(budget.threads, "cpu"), after=(train.name,),
+            scoring_job = Job(seeded(f"{horizon} s: dilong", seed), f"{MODULE}:score_dilong",
+                              {"crop": crop, **where}, Resources.for_device(budget.threads, "cpu"),
+                              after=(train.name,),
                               permanent=SETUP_ERRORS)  # fmt: skip
             trainings.append((seed, [train, scoring_job]))
     # every horizon's seed 0 first, then seed 1 ...: a sweep stopped early has whole curves of fewer seeds
@@ -186,7 +188,6 @@ def score_dilong(
     inputs: dict[str, Any],
 ) -> dict[str, Any]:
     """The record of the Di-Long its training job (the one input) trained for one horizon (a job)."""
-    from predictors.dilong.training import load_checkpoint
     from predictors.registry import make_predictor
 
     scored = SweepBudget(**budget)
@@ -195,7 +196,6 @@ def score_dilong(
     path, fields = calibrated_point(trained["checkpoint"], scored, data_root)
     predictor = make_predictor("dilong", checkpoint=str(path))
     return {"method": "dilong", **where, "checkpoint": str(path), "crop": crop, **fields,
-            "seed": int(load_checkpoint(path)["train_config"]["seed"]),
             **score(predictor, test, scored, data_root, dataset == "sdd")}  # fmt: skip
 
 
@@ -219,7 +219,9 @@ def markdown(payload: dict[str, Any]) -> str:
             cells.append("-" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}{spread}")
         trained = by.get((h, "dilong"))
         if "dilong" in methods:
-            cells += ["-", "-"] if trained is None else [_temperatures(trained), convergence_cell(trained)]
+            cells += (
+                ["-", "-"] if trained is None else [temperatures_cell(trained), convergence_cell(trained)]
+            )
         rows.append(cells)
     seeds = max((r.get("training_seeds", 1) for r in records if r["method"] == "dilong"), default=1)
     trained_over = (f"; dilong: mean over {seeds} training seeds, +- the FDE's std across them" if seeds > 1
@@ -230,12 +232,6 @@ def markdown(payload: dict[str, Any]) -> str:
     if "dilong" in methods:
         columns += ["dilong T", "dilong epochs (best), training wall, last-quarter val gain"]
     return head + format_table(columns, rows, markdown=True) + "\n"
-
-
-def _temperatures(record: dict[str, Any]) -> str:
-    """The sampling temperature(s) validation chose, one per training seed."""
-    seeds = record.get("per_seed") or [record]
-    return ", ".join(f"{r['temperature']:g}" for r in seeds if "temperature" in r) or "-"
 
 
 def plot(records: list[dict[str, Any]], path: Path, samples: int, title: str = "") -> None:

@@ -317,11 +317,15 @@ def calibrated_point(
     Every Di-Long of a sweep is sampled as the shipped checkpoint is, at the temperature its own
     validation windows pick, so a point is not judged at a temperature its maps were not made for.
     """
+    import json
+
     best = Path(best)
     target = best.with_name("calibrated.pt")
     calibration = calibrated(best, target, budget, data_root)
     trained = convergence(best.with_name("metrics.csv"))
-    fields = {"temperature": calibration["temperature"],
+    # the run's training seed from its config.json: no second load of the checkpoint for it
+    seed = int(json.loads(best.with_name("config.json").read_text())["train_config"]["seed"])
+    fields = {"seed": seed, "temperature": calibration["temperature"],
               **{k: v for k, v in trained.items() if k not in ("val_fde_m", "val_fde_px")}}  # fmt: skip
     return target, fields
 
@@ -362,6 +366,18 @@ def pool_training_seeds(records: list[dict[str, Any]]) -> dict[str, Any]:
                    plateaued=all(r.get("plateaued") for r in records))  # fmt: skip
     out.update(training_seeds=len(records), spread="training seeds")
     return out
+
+
+def seeded(name: str, seed: int, sep: str = " ") -> str:
+    """A sweep point's job or folder name for a training seed: seed 0 keeps the one-seed sweep's
+    ``name``, the others get ``<sep>s<seed>``."""
+    return name if seed == 0 else f"{name}{sep}s{seed}"
+
+
+def temperatures_cell(record: dict[str, Any]) -> str:
+    """The sampling temperature(s) validation chose, one per training seed ("-" without any)."""
+    seeds = record.get("per_seed") or [record]
+    return ", ".join(f"{r['temperature']:g}" for r in seeds if "temperature" in r) or "-"
 
 
 def spread(training_seeds: int) -> str:

@@ -35,9 +35,11 @@ from benchmarks.sweeps import (
     run_jobs,
     score,
     scoring,
+    seeded,
     spread,
     sweep_payload,
     sweep_setup,
+    temperatures_cell,
     training_job,
 )
 from predictors.tables import format_table
@@ -71,7 +73,7 @@ def run(
     done = grid.results
 
     def pooled(name: str) -> dict[str, Any] | None:
-        scored = [done[n] for n in (_seeded(name, s) for s in range(training_seeds)) if n in done]
+        scored = [done[n] for n in (seeded(name, s) for s in range(training_seeds)) if n in done]
         return pool_training_seeds(scored) if scored else None
 
     records = []
@@ -85,11 +87,6 @@ def run(
         if scored is not None:
             references.append({"method": method, **scored})
     return records, references, grid.failed
-
-
-def _seeded(name: str, seed: int) -> str:
-    """A point's job name for a training seed (seed 0 keeps the one-seed sweep's name)."""
-    return name if seed == 0 else f"{name} s{seed}"
 
 
 #: Reference job name -> its row's method.
@@ -115,12 +112,12 @@ def jobs(
     # every point's seed 0 first, then seed 1 ...: a sweep stopped early has whole curves of fewer seeds
     for seed in range(training_seeds):
         for name, folder, model in points:
-            seeded, tag = _seeded(name, seed), "" if seed == 0 else f"-s{seed}"
-            train = training_job(f"{seeded}: training", runs / f"{folder}{tag}", train_dataset, budget,
-                                 data_root, model=model, seed=seed)  # fmt: skip
+            point = seeded(name, seed)
+            train = training_job(f"{point}: training", runs / seeded(folder, seed, "-"), train_dataset,
+                                 budget, data_root, model=model, seed=seed)  # fmt: skip
             planned += [
                 train,
-                Job(seeded, f"{MODULE}:score_student", where, cpus, (train.name,), SETUP_ERRORS),
+                Job(point, f"{MODULE}:score_student", where, cpus, (train.name,), SETUP_ERRORS),
             ]
     planned.append(Job("cv-sampled", f"{MODULE}:score_cv_sampled", where, permanent=SETUP_ERRORS))
     return planned
@@ -138,7 +135,6 @@ def score_student(
 ) -> dict[str, Any]:
     """The student its training job (the one input) trained, calibrated on its validation windows,
     scored on the test windows (a job)."""
-    from predictors.dilong.training import load_checkpoint
     from predictors.registry import make_predictor
 
     scored = SweepBudget(**budget)
@@ -146,8 +142,7 @@ def score_student(
     path, fields = calibrated_point(trained["checkpoint"], scored, data_root)
     predictor = make_predictor("dilong", checkpoint=str(path))
     test = _test(dataset, scored, data_root)
-    seed = int(load_checkpoint(path)["train_config"]["seed"])
-    return {"checkpoint": str(path), "seed": seed, **fields,
+    return {"checkpoint": str(path), **fields,
             **score(predictor, test, scored, data_root, dataset == "sdd")}  # fmt: skip
 
 
@@ -172,9 +167,7 @@ def markdown(payload: dict[str, Any]) -> str:
         return f"{r[m]:.2f} +- {r[f'{m}_std']:.2f}"
 
     def trained(r: dict) -> list[str]:
-        seeds = r.get("per_seed") or [r]
-        temperatures = ", ".join(f"{x['temperature']:g}" for x in seeds if "temperature" in x) or "-"
-        return [temperatures, convergence_cell(r)]
+        return [temperatures_cell(r), convergence_cell(r)]
 
     rows = [[f"{r['teacher_obs_s']} s", f"{r['anchor_s']} s", cell(r, "ade"), cell(r, "fde"), *trained(r)]
             for r in records]  # fmt: skip

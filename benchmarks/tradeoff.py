@@ -53,6 +53,8 @@ from benchmarks.sweeps import (
     report_failures,
     run_jobs,
     score_checkpoint,
+    seeded,
+    temperatures_cell,
     training_job,
 )
 from predictors.data.root import DataRoot
@@ -227,7 +229,7 @@ def _candidate(text: str) -> tuple[str, int | None]:
 def _seed_folders(name: str, training_seeds: int) -> list[tuple[int, str]]:
     """(training seed, run folder) of a candidate: seed 0 in ``name`` (the one-seed study's), then
     ``name-s1`` ..."""
-    return [(seed, name if seed == 0 else f"{name}-s{seed}") for seed in range(training_seeds)]
+    return [(seed, seeded(name, seed, "-")) for seed in range(training_seeds)]
 
 
 def markdown(payload: dict[str, Any]) -> str:
@@ -252,7 +254,7 @@ def markdown(payload: dict[str, Any]) -> str:
     for r in payload["records"]:
         lat = r["latency"]
         conv = convergence_cell(r)
-        temperature = ", ".join(f"{x['temperature']:g}" for x in r.get("per_seed") or [r])
+        temperature = temperatures_cell(r)
         trained_seeds = str(r.get("training_seeds", 1)) if "epochs" in r else "-"
         rows.append([r["candidate"], r["change"], trained_seeds, temperature, pm(r, "ade"), pm(r, "fde"),
                      pm(r, "kde_nll"), pm(r, "miss_rate"), f"{lat['median_ms']:.1f} ({lat['min_ms']:.1f}) ms",
