@@ -225,3 +225,35 @@ class ThreadSplitCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         return True
+
+
+class ForecastGateCallback(BaseCallback):
+    """Opens the policy's forecast gate (`CrowdFeaturesExtractor.open_forecast_gate`) at the first
+    rollout that starts at or after ``from_steps`` env steps (a resumed run past it finds it open
+    already: the gate is saved with the model)."""
+
+    def __init__(self, from_steps: int, verbose: int = 0):
+        super().__init__(verbose)
+        self.from_steps = int(from_steps)
+
+    def _extractors(self) -> list:
+        policy = self.model.policy
+        names = ("features_extractor", "pi_features_extractor", "vf_features_extractor")
+        found = {id(e): e for e in (getattr(policy, n, None) for n in names) if e is not None}
+        return [e for e in found.values() if hasattr(e, "open_forecast_gate")]
+
+    def _on_rollout_start(self) -> None:
+        if self.model.num_timesteps < self.from_steps:
+            return
+        for extractor in self._extractors():
+            if not extractor.forecast_open:
+                extractor.open_forecast_gate()
+                if self.verbose:
+                    print(f"forecast let in at {self.model.num_timesteps:,} env steps")
+
+    def _on_rollout_end(self) -> None:
+        open_ = all(e.forecast_open for e in self._extractors())
+        self.logger.record("train/forecast_gate_open", float(open_))
+
+    def _on_step(self) -> bool:
+        return True

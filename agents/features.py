@@ -13,6 +13,10 @@ S from ``forecast_weights``, H from ``forecast``), so one class serves every (N,
     obstacles (B, R) / ray_range ---------------------> obstacle MLP ---------> o (B, obstacle_dim)
     (forecast_zero_init=True: the trajectory MLP's last layer is linear and starts at zero, so an
      untrained policy ignores the forecast: see `_mlp`)
+    (forecast_gated=True: the forecast summary (and conflict features) pass through a gate that
+     starts closed, so the policy first learns as the forecast-free one and the forecast encoder
+     is neither run nor trained; `open_forecast_gate` opens it, and the encoder's zero-initialised
+     last layer makes the switch continuous)
     (forecast_relative=True: each step's offset is taken from where the robot will be then if it
      keeps its velocity, clipped to +-`NEAR_RANGE_M`: a far future 30 m away no longer outweighs
      the near one in the pooled features; see `_trajectory_features`)
@@ -137,6 +141,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         conflict_horizon_s: float = 8.0,
         forecast_zero_init: bool = False,
         forecast_relative: bool = False,
+        forecast_gated: bool = False,
     ):
         super().__init__(observation_space, features_dim)
         shapes = infer_crowd_shapes(observation_space, n_agents)
@@ -155,6 +160,7 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
                 f"{forecast_dt} and {conflict_horizon_s}"
             )
         self.forecast_relative = bool(forecast_relative) and self.has_forecast
+        self.forecast_gated = bool(forecast_gated) and self.has_forecast
         if self.forecast_relative and not forecast_dt > 0:
             raise ValueError(f"forecast_relative needs forecast_dt > 0, got {forecast_dt}")
         self.forecast_dt = float(forecast_dt)
@@ -167,7 +173,11 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             # one and the forecast enters only as its gradient grows it (measured on the plaza: ahead
             # of the default encoder at 100k steps, behind no forecast from 300k on; README Agents)
             sizes = [self.horizon * 4, forecast_dim, forecast_dim]
-            self.forecast_net = _mlp(sizes, zero_out=forecast_zero_init)
+            self.forecast_dim = int(forecast_dim)
+            self.forecast_net = _mlp(sizes, zero_out=forecast_zero_init or self.forecast_gated)
+            if self.forecast_gated:
+                # persistent: a saved model keeps whether its policy sees the forecast yet
+                self.register_buffer("forecast_gate", th.zeros(()))
             agent_in += forecast_dim + (CONFLICT_DIM if self.forecast_conflict else 0)
         self.agent_net = _mlp([agent_in, agent_dim, agent_dim])
         self.rays = shapes["rays"]
@@ -180,6 +190,16 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
             self.obstacle_net = _mlp([self.rays, obstacle_dim, obstacle_dim])
             head_in += obstacle_dim
         self.head = _mlp([head_in, features_dim])
+
+    @property
+    def forecast_open(self) -> bool:
+        """Whether the forecast reaches the features (always, unless ``forecast_gated`` and closed)."""
+        return self.has_forecast and (not self.forecast_gated or bool(self.forecast_gate > 0))
+
+    def open_forecast_gate(self) -> None:
+        """Let the forecast in from now on (a no-op unless ``forecast_gated``)."""
+        if self.has_forecast and self.forecast_gated:
+            self.forecast_gate.fill_(1.0)
 
     def _joint(self, robot: th.Tensor, agents: th.Tensor, offsets: th.Tensor) -> th.Tensor:
         """(B, N, JOINT_DIM): the robot's state beside each agent and their closest approach.
@@ -289,7 +309,13 @@ class CrowdFeaturesExtractor(BaseFeaturesExtractor):
         agents = th.where(mask[..., None], agents, th.zeros_like(agents))
         offsets = agents[..., :2] / scale
         parts = [offsets, agents[..., 2:]]
-        if self.has_forecast:
+        if self.has_forecast and not self.forecast_open:
+            # gate closed: the policy is the forecast-free one; the encoder is skipped, so it gets
+            # no gradient and Adam no state until the gate opens
+            parts.append(offsets.new_zeros(batch, n, self.forecast_dim))
+            if self.forecast_conflict:
+                parts.append(offsets.new_zeros(batch, n, CONFLICT_DIM))
+        elif self.has_forecast:
             s, h = self.samples, self.horizon
             fc = observations["forecast"].float().reshape(batch, n, s, h, 2)
             fc = fc.masked_fill(~mask[:, :, None, None, None], 0.0)  # metres; one pass over the largest key

@@ -60,6 +60,7 @@ from agents.callbacks import (
     CHECKPOINT_MODEL,
     CHECKPOINT_NORMALIZATION,
     EpisodeLogCallback,
+    ForecastGateCallback,
     ManifestEvalCallback,
     RunCheckpointCallback,
     ThreadSplitCallback,
@@ -178,6 +179,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
             "forecast_conflict": config.forecast_conflict,
             "forecast_zero_init": config.forecast_zero_init,
             "forecast_relative": config.forecast_relative,
+            "forecast_gated": config.forecast_from_steps > 0,
             "forecast_dt": SETTINGS[_forecast_setting(config)].dt,
         },
         "net_arch": list(config.net_arch),
@@ -417,6 +419,8 @@ def _callbacks(
     rows = read_episode_log(episode_file, done) if done and episode_file.is_file() else None
     episode_log = EpisodeLogCallback(str(episode_file), rows=rows)
     callbacks: list[BaseCallback] = [episode_log]
+    if config.forecast_from_steps:
+        callbacks.append(ForecastGateCallback(config.forecast_from_steps))
     if config.workers > 1:
         # the workers own the cores while they step; the update may use torch_threads of them
         callbacks.append(ThreadSplitCallback(collect=1, update=th.get_num_threads()))

@@ -78,6 +78,10 @@ class TrainConfig:
     # each forecast step seen relative to where the robot will be then at its present velocity,
     # clipped to +-5 m (agents.features NEAR_RANGE_M), instead of to where it is now
     forecast_relative: bool = False
+    # env steps the policy learns blind to the forecast before it is let in (0: from the start):
+    # the forecast encoder is gated off until then and starts at zero (as with forecast_zero_init),
+    # so the policy first learns as the forecast-free one and the switch is continuous
+    forecast_from_steps: int = 0
     net_arch: list[int] = field(default_factory=lambda: [128, 128])  # policy / value (or Q) MLPs
     # PPO: one features extractor for the policy and the value function (SB3's default), or one
     # each, so the value loss (collisions are hard to predict) does not reshape the policy's features
@@ -151,6 +155,15 @@ class TrainConfig:
         for name in (*counts, "bc_steps", "bc_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.forecast_from_steps < 0:
+            raise ValueError(f"forecast_from_steps must be at least 0, got {self.forecast_from_steps}")
+        if self.forecast_from_steps and self.forecast == "none":
+            raise ValueError("forecast_from_steps needs a forecast to let in; forecast is 'none'")
+        if self.forecast_from_steps >= self.total_steps:
+            raise ValueError(
+                f"forecast_from_steps ({self.forecast_from_steps:,}) must be below total_steps "
+                f"({self.total_steps:,}), or the policy never sees the forecast"
+            )
         bad_keys = sorted(set(self.normalize_obs_keys) - set(NORMALIZABLE_KEYS))
         if bad_keys:
             raise ValueError(

@@ -167,6 +167,52 @@ def test_zero_initialised_forecast_encoder_starts_blind_to_the_forecast_and_then
     assert isinstance(CrowdFeaturesExtractor(space, features_dim=8).forecast_net[-1], th.nn.ReLU)
 
 
+def test_gated_forecast_encoder_is_blind_and_untrained_until_opened_then_continuous() -> None:
+    th.manual_seed(0)
+    n = 4
+    space = _space(n, 3, 6)
+    ext = CrowdFeaturesExtractor(space, features_dim=8, forecast_gated=True, forecast_conflict=True)
+    obs = _batch(space, [4, 2])
+    moved = dict(obs, forecast=obs["forecast"] + 3.0)
+    assert not ext.forecast_open
+    closed = ext(obs)
+    assert th.equal(closed, ext(moved))  # the forecast (and its conflict features) cannot reach it
+    closed.sum().backward()
+    assert all(p.grad is None for p in ext.forecast_net.parameters())  # nor is its encoder trained
+    ext.zero_grad(set_to_none=True)
+    ext.open_forecast_gate()
+    assert ext.forecast_open and ext.state_dict()["forecast_gate"] == 1.0  # saved with the model
+    # opening changes nothing at once (the encoder's last layer starts at zero; the conflict
+    # features are what a trained-blind policy never saw, so they are off for this comparison)
+    plain = CrowdFeaturesExtractor(space, features_dim=8, forecast_gated=True)
+    reference = plain(obs)
+    plain.open_forecast_gate()
+    assert th.allclose(plain(obs), reference)
+    loss = (plain(obs) - th.randn(2, 8, generator=th.Generator().manual_seed(2))).pow(2).sum()
+    loss.backward()
+    assert plain.forecast_net[-1].weight.grad.abs().sum() > 0  # ... and from now on it learns
+
+
+def test_forecast_from_steps_lets_the_forecast_in_at_that_step_and_is_checked(tmp_path) -> None:
+    with pytest.raises(ValueError, match="forecast is 'none'"):
+        TrainConfig(forecast="none", forecast_from_steps=100)
+    with pytest.raises(ValueError, match="must be below total_steps"):
+        TrainConfig(forecast_from_steps=1000, total_steps=1000)
+    config = TrainConfig(
+        n_envs=1, n_steps=32, batch_size=16, n_epochs=1, total_steps=96, forecast_from_steps=64,
+        eval_freq=0, checkpoint_freq=32, env_config=FAST_ENV, out=str(tmp_path / "run"), **TINY,
+    )  # fmt: skip
+    run = train(config, progress=False)
+    progress = (run / "logs" / "progress.csv").read_text().splitlines()
+    column = progress[0].split(",").index("train/forecast_gate_open")
+    opened = [float(line.split(",")[column]) for line in progress[1:]]
+    assert opened == [0.0, 0.0, 1.0]  # rollouts ending at 32 and 64 blind; the one from 64 on not
+    model = load_policy(run / "model.zip", device="cpu")
+    assert model.policy.features_extractor.forecast_open
+    early = load_policy(run / "checkpoints" / "model_32_steps.zip", device="cpu")
+    assert not early.policy.features_extractor.forecast_open
+
+
 def test_forecast_conflict_features_say_where_a_forecast_crosses_the_robots_way() -> None:
     # the robot drives +x at 1.5 m/s; a standing pedestrian 6 m ahead, 2 m to the side is forecast
     # (sample 0, weight 0.75) to walk across the robot's way, reaching (6, 0) at t = 4 s, where the
