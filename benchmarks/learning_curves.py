@@ -7,7 +7,10 @@ action saturation; and, where the run evaluated itself (``eval/evaluations.npz``
 manifest at each evaluation. Runs that share a label (training seeds of one setup) are drawn as
 their mean with a band from the lowest to the highest seed.
 
-    python -m benchmarks.learning_curves LABEL=RUN[,RUN...] [LABEL=...] [--bin 25000]
+A source may also be ``FILE.json#GROUP``: the curves of GROUP in a JSON this tool wrote before,
+so a figure can set new runs beside runs whose folders are gone (the bins must be the same).
+
+    python -m benchmarks.learning_curves LABEL=SOURCE[,SOURCE...] [LABEL=...] [--bin 25000]
         [--out DIR] [--name learning_curves]
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from predictors.atomic import atomic_write_json
+from predictors.integrity import sign_json, verify_json
 
 #: Binned measures of a curve, as JSON keys.
 MEASURES = ("success", "collision_pedestrian", "collision_agent", "collision_obstacle", "timeout",
@@ -57,6 +62,29 @@ def load_curve(run: str | Path, bin_steps: int = 25_000) -> dict[str, Any]:
     return out
 
 
+def load_saved(source: str, bin_steps: int) -> list[dict[str, Any]]:
+    """The curves of one group of a JSON this tool wrote: ``source`` is ``FILE.json#GROUP``."""
+    file, _, group = source.partition("#")
+    path = Path(file)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing (from {source!r}: expected FILE.json#GROUP)")
+    try:
+        data = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not JSON ({exc})") from None
+    groups = data.get("groups")
+    if not isinstance(groups, dict) or "bin_steps" not in data:
+        raise ValueError(f"{path} is not a learning-curves JSON (no 'bin_steps' and 'groups')")
+    if group not in groups:
+        raise ValueError(f"{path} has no group {group!r}; it has {', '.join(map(repr, groups))}")
+    if data["bin_steps"] != bin_steps:
+        raise ValueError(
+            f"{path} was binned at {data['bin_steps']} env steps, not {bin_steps}: "
+            f"pass --bin {data['bin_steps']}"
+        )
+    return list(groups[group])
+
+
 def load_evaluations(run: str | Path) -> dict[str, list]:
     """``{"eval_steps", "eval_success", "eval_episodes"}`` from a run's evaluations (empty lists if none)."""
     path = Path(run) / "eval" / "evaluations.npz"
@@ -74,10 +102,20 @@ def load_evaluations(run: str | Path) -> dict[str, list]:
     }
 
 
+def last_full_bin(curves: Sequence[dict[str, Any]]) -> int:
+    """Index of the last bin all runs reached that is not a stub: the rollout that overshoots the
+    step budget leaves a last bin of a few episodes, which would stand for the run's end."""
+    n = min(len(c["steps"]) for c in curves)
+    for i in range(n - 1, -1, -1):
+        if all(c["episodes"][i] >= 0.25 * np.median(c["episodes"][:n]) for c in curves):
+            return i
+    return n - 1
+
+
 def band(curves: Sequence[dict[str, Any]], measure: str, steps: str = "steps") -> dict[str, list[float]]:
-    """Mean, lowest and highest of ``measure`` over runs, at the ``steps`` (the training bins, or
-    ``"eval_steps"`` for the evaluations) all of them reached."""
-    n = min(len(c[steps]) for c in curves)
+    """Mean, lowest and highest of ``measure`` over runs, at the ``steps`` (the training bins up to
+    the last full one, or ``"eval_steps"`` for the evaluations) all of them reached."""
+    n = min(len(c[steps]) for c in curves) if steps != "steps" else last_full_bin(curves) + 1
     values = np.array([c[measure][:n] for c in curves], dtype=np.float64)
     return {
         "steps": list(curves[0][steps][:n]),
@@ -148,8 +186,10 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m benchmarks.learning_curves", description=__doc__.splitlines()[0]
     )
     parser.add_argument(
-        "runs", nargs="+", help="LABEL=RUN[,RUN...]: training run folders, seeds of one setup"
-    )
+        "runs", nargs="+",
+        help="LABEL=SOURCE[,SOURCE...]: training run folders (or FILE.json#GROUP, the curves of a "
+        "group in a JSON this tool wrote), seeds of one setup",
+    )  # fmt: skip
     parser.add_argument("--bin", type=int, default=25_000, help="env steps a bin (default 25000)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--name", default="learning_curves", help="file name of the JSON and PNG")
@@ -161,15 +201,27 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.runs:
         label, sep, runs = spec.partition("=")
         if not sep or not label or not runs:
-            parser.error(f"expected LABEL=RUN[,RUN...], got {spec!r}")
-        groups[label] = [load_curve(r, args.bin) for r in runs.split(",")]
+            parser.error(f"expected LABEL=SOURCE[,SOURCE...], got {spec!r}")
+        curves: list[dict[str, Any]] = []
+        for source in runs.split(","):
+            try:
+                if "#" in source and source.partition("#")[0].endswith(".json"):
+                    curves.extend(load_saved(source, args.bin))
+                else:
+                    curves.append(load_curve(source, args.bin))
+            except (OSError, ValueError) as exc:  # a ChecksumError is a ValueError
+                parser.error(str(exc))
+        groups[label] = curves
     args.out.mkdir(parents=True, exist_ok=True)
     png = plot(groups, args.out / f"{args.name}.png", args.title)
-    atomic_write_json(args.out / f"{args.name}.json", {"bin_steps": args.bin, "groups": groups})
+    atomic_write_json(args.out / f"{args.name}.json", sign_json({"bin_steps": args.bin, "groups": groups}))
     for label, curves in groups.items():
         b = band(curves, "success")
-        last = f"{b['mean'][-1]:.2f} [{b['low'][-1]:.2f}, {b['high'][-1]:.2f}]"
-        print(f"{label}: success in the last bin ({b['steps'][-1]} steps) {last} over {len(curves)} run(s)")
+        i = last_full_bin(curves)
+        last = f"{b['mean'][i]:.2f} [{b['low'][i]:.2f}, {b['high'][i]:.2f}]"
+        print(
+            f"{label}: success in the last full bin ({b['steps'][i]} steps) {last} over {len(curves)} run(s)"
+        )
     print(f"wrote {png} and {args.out / (args.name + '.json')}")
     return 0
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents.callbacks import EPISODE_COLUMNS
-from benchmarks.learning_curves import load_curve, main
+from benchmarks.learning_curves import last_full_bin, load_curve, main
 
 
 def _run(folder: Path, outcomes: list[tuple[int, str]], evals: dict[int, list[float]] | None = None) -> Path:
@@ -65,4 +65,48 @@ def test_bad_runs_and_specs_are_refused_by_name(tmp_path: Path, capsys) -> None:
         load_curve(broken)
     with pytest.raises(SystemExit) as exit_info:
         main(["no-label-here"])
-    assert exit_info.value.code == 2 and "expected LABEL=RUN" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "expected LABEL=SOURCE" in capsys.readouterr().err
+
+
+def test_saved_groups_are_drawn_again_beside_new_runs_and_bad_sources_refused(tmp_path: Path, capsys) -> None:
+    a = _run(tmp_path / "a", [(10, "success"), (60, "pedestrian")])
+    out = tmp_path / "out"
+    assert main([f"old={a}", "--bin", "50", "--out", str(out), "--name", "first"]) == 0
+    saved = out / "first.json"
+    b = _run(tmp_path / "b", [(10, "pedestrian"), (20, "success")])
+    assert main([f"old={saved}#old", f"new={b}", "--bin", "50", "--out", str(out), "--name", "second"]) == 0
+    data = json.loads((out / "second.json").read_text())
+    # the saved group comes back as it was written, its run folder named as before
+    assert data["groups"]["old"] == json.loads(saved.read_text())["groups"]["old"]
+    assert data["groups"]["old"][0]["run"] == str(a) and data["groups"]["new"][0]["success"] == [0.5]
+    cases = {
+        f"x={saved}#nothing": "has no group 'nothing'; it has 'old'",
+        f"x={tmp_path / 'gone.json'}#old": "gone.json is missing",
+    }
+    for spec, message in cases.items():
+        with pytest.raises(SystemExit) as exit_info:
+            main([spec, "--bin", "50", "--out", str(out)])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"x={saved}#old", "--bin", "25", "--out", str(out)])
+    assert (
+        exit_info.value.code == 2
+        and "binned at 50 env steps, not 25: pass --bin 50" in capsys.readouterr().err
+    )
+    edited = json.loads(saved.read_text())
+    edited["groups"]["old"][0]["success"] = [1.0, 1.0]
+    saved.write_text(json.dumps(edited))
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"x={saved}#old", "--bin", "50", "--out", str(out)])
+    assert exit_info.value.code == 2 and "damaged or was edited" in capsys.readouterr().err
+    # a run folder that is not there is refused by name too, not with a traceback
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"x={tmp_path / 'nowhere'}", "--out", str(out)])
+    assert exit_info.value.code == 2 and "episodes.csv is missing" in capsys.readouterr().err
+
+
+def test_the_summary_skips_a_stub_last_bin() -> None:
+    full = {"steps": [50, 100, 150], "episodes": [40, 44, 3]}
+    assert last_full_bin([full]) == 1
+    assert last_full_bin([full, {"steps": [50, 100], "episodes": [40, 41]}]) == 1
+    assert last_full_bin([{"steps": [50, 100], "episodes": [40, 30]}]) == 1
