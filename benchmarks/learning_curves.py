@@ -9,6 +9,7 @@ their mean with a band from the lowest to the highest seed.
 
 A source may also be ``FILE.json#GROUP``: the curves of GROUP in a JSON this tool wrote before,
 so a figure can set new runs beside runs whose folders are gone (the bins must be the same).
+Sources are separated by commas; a comma followed by a space is part of a group's label.
 
     python -m benchmarks.learning_curves LABEL=SOURCE[,SOURCE...] [LABEL=...] [--bin 25000]
         [--out DIR] [--name learning_curves]
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -203,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not label or not runs:
             parser.error(f"expected LABEL=SOURCE[,SOURCE...], got {spec!r}")
         curves: list[dict[str, Any]] = []
-        for source in runs.split(","):
+        for source in re.split(r",(?! )", runs):  # "a, b" in a group's label stays one
             try:
                 if "#" in source and source.partition("#")[0].endswith(".json"):
                     curves.extend(load_saved(source, args.bin))

@@ -79,6 +79,14 @@ def test_saved_groups_are_drawn_again_beside_new_runs_and_bad_sources_refused(tm
     # the saved group comes back as it was written, its run folder named as before
     assert data["groups"]["old"] == json.loads(saved.read_text())["groups"]["old"]
     assert data["groups"]["old"][0]["run"] == str(a) and data["groups"]["new"][0]["success"] == [0.5]
+    # a label with ", " in it is one group, and a saved group and a run folder can share a label
+    assert main([f"a, b={a}", "--bin", "50", "--out", str(out), "--name", "third"]) == 0
+    assert (
+        main([f"both={out / 'third.json'}#a, b,{b}", "--bin", "50", "--out", str(out), "--name", "fourth"])
+        == 0
+    )
+    both = json.loads((out / "fourth.json").read_text())["groups"]["both"]
+    assert [c["run"] for c in both] == [str(a), str(b)]
     cases = {
         f"x={saved}#nothing": "has no group 'nothing'; it has 'old'",
         f"x={tmp_path / 'gone.json'}#old": "gone.json is missing",
