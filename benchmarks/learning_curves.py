@@ -108,8 +108,9 @@ def last_full_bin(curves: Sequence[dict[str, Any]]) -> int:
     """Index of the last bin all runs reached that is not a stub: the rollout that overshoots the
     step budget leaves a last bin of a few episodes, which would stand for the run's end."""
     n = min(len(c["steps"]) for c in curves)
+    floors = [0.25 * np.median(c["episodes"][:n]) for c in curves]
     for i in range(n - 1, -1, -1):
-        if all(c["episodes"][i] >= 0.25 * np.median(c["episodes"][:n]) for c in curves):
+        if all(c["episodes"][i] >= floor for c, floor in zip(curves, floors, strict=True)):
             return i
     return n - 1
 
