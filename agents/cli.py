@@ -90,6 +90,63 @@ def _new_config(args: argparse.Namespace, overrides: dict) -> TrainConfig:
     return TrainConfig.from_dict({**fields, **overrides})
 
 
+def cmd_agent_tune(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("optuna") is None:
+        raise ValueError('dilong agent tune needs Optuna, which is not installed: pip install -e ".[tune]"')
+    from agents.tuning import SPACE, TuneConfig, tune
+
+    base = json_object(args.overrides, "--overrides", '{"n_envs": 16}')
+    env_config = json_object(args.env_config, "--env-config", '{"guidance": {"type": "path"}}')
+    if env_config:
+        base["env_config"] = env_config
+    if args.scenes:
+        base["scenes"] = args.scenes
+    space = list(SPACE) if args.space is None else [s.strip() for s in args.space.split(",") if s.strip()]
+    if args.forecast == "none" and args.space is None:
+        space.remove("horizon_steps")  # the observed forecast's length: nothing to search without one
+    config = TuneConfig(
+        out=str(args.out), forecast=args.forecast, base=base, space=space, n_trials=args.trials,
+        trial_steps=args.trial_steps, evals_per_trial=args.evals, val_scenes=args.val_scenes,
+        n_val_episodes=args.val_episodes, seed=args.seed, jobs=args.jobs,
+    )  # fmt: skip
+    summary = tune(config, data_root=args.data_root, progress=not args.quiet)
+    rows = sorted(
+        (t for t in summary["trials"] if t["state"] in ("complete", "pruned")),
+        key=lambda t: -1.0 if t["success"] is None else -t["success"],
+    )
+    head = ["trial", "state", "val success", "train success", "wall (s)", *config.space]
+    table = [
+        [t["number"], t["state"], _fmt(t["success"]), _fmt(t["train_success"]), _fmt(t["wall_s"], 0),
+         *(_fmt(t["params"].get(name)) for name in config.space)]
+        for t in rows
+    ]  # fmt: skip
+    print(format_table(head, table))
+    best = summary["best"]
+    if best is None:
+        print("no trial completed")
+    else:
+        print(f"best: trial {best['number']}, validation success {best['success']:.2f}; train it with")
+        print(f"  {best['command']}")
+    if summary["importance"]:
+        print("importance: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["importance"].items()))
+    print(f"study and trials in {args.out}")
+    return 0
+
+
+def _fmt(value: object, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return (
+            f"{value:.{digits}g}"
+            if abs(value) < 1e-2 and value
+            else f"{value:.{digits}f}".rstrip("0").rstrip(".")
+        )
+    return str(value)
+
+
 def cmd_agent_eval(args: argparse.Namespace) -> int:
     from agents.evaluation import (
         aggregate,
@@ -198,6 +255,32 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_data_root(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_agent_train)
+    p = agent.add_parser(
+        "tune", help="search PPO hyperparameters with Optuna on validation scenes (resumable, parallel)"
+    )
+    p.add_argument("--forecast", choices=forecasts, default="dilong", help="default dilong")
+    p.add_argument("--out", type=Path, required=True, help="study folder (resumed when it holds one)")
+    p.add_argument("--trials", type=int, default=20, help="finished trials the study stops at (default 20)")
+    p.add_argument("--trial-steps", type=int, default=300_000, help="env steps a trial (default 300,000)")
+    p.add_argument("--evals", type=int, default=3, help="validation evaluations a trial (default 3)")
+    p.add_argument("--jobs", type=int, default=1, help="trials run at once, one process and core each")
+    p.add_argument(
+        "--space",
+        default=None,
+        help="comma-separated hyperparameters to search (default: all of agents.tuning.SPACE)",
+    )
+    p.add_argument("--scenes", nargs="+", default=None, help="training scenes (default synthetic:plaza)")
+    p.add_argument(
+        "--val-scenes", nargs="+", default=None,
+        help="validation scenes, apart from training and test (default synthetic:plaza-4 for the plaza)",
+    )  # fmt: skip
+    p.add_argument("--val-episodes", type=int, default=60, help="validation episodes (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="training seed of every trial (default 0)")
+    p.add_argument("--env-config", default=None, help="env config overrides every trial shares, as JSON")
+    p.add_argument("--overrides", default=None, help="TrainConfig fields every trial shares, as JSON")
+    add_data_root(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_agent_tune)
     p = agent.add_parser(
         "eval", help="run a policy on a fixed episode manifest; per-episode JSONL + aggregate"
     )

@@ -249,8 +249,14 @@ def _eval_setup(
     return episodes, eval_scenes, meta
 
 
-def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> Path:
+def train(
+    config: TrainConfig, progress: bool = True, resume: bool = False, after_eval: BaseCallback | None = None
+) -> Path:
     """Train an agent as ``config`` says; return the run folder (model.zip, configs, stats).
+
+    ``after_eval`` runs after each held-apart evaluation (SB3's ``callback_after_eval``: its
+    ``parent`` is the evaluator); returning False from it ends training there, as a pruned
+    hyperparameter trial does (`agents.tuning`).
 
     ``resume`` continues the run already in the folder (see the module docstring), or starts it
     when there is none; without it a folder holding a run is refused. With ``workers > 1`` the
@@ -329,7 +335,7 @@ def train(config: TrainConfig, progress: bool = True, resume: bool = False) -> P
         cloning = _clone(config, env_config, model, progress) if config.bc_teacher and not previous else None
         bar = progress and not rich_bar
         before = (previous.learn_seconds, previous.eval_seconds) if previous is not None else (0.0, 0.0)
-        callbacks, evaluator = _callbacks(config, out, done, before, eval_env, len(episodes), bar)
+        callbacks, evaluator = _callbacks(config, out, done, before, eval_env, len(episodes), bar, after_eval)
         start = time.perf_counter()
         model.learn(
             config.total_steps - done,
@@ -411,6 +417,7 @@ def _callbacks(
     eval_env: VecEnv,
     n_eval_episodes: int,
     tqdm_bar: bool,
+    after_eval: BaseCallback | None = None,
 ) -> tuple[list[BaseCallback], ManifestEvalCallback | None]:
     """A run's callbacks (episode log, thread split, evaluation, checkpoints, progress bar) and its
     evaluator; a run resumed after ``done`` env steps continues its log, evaluations and the
@@ -432,6 +439,7 @@ def _callbacks(
             eval_freq=max(1, config.eval_freq // config.n_envs),
             log_path=str(out / "eval"),
             best_model_save_path=str(out / "best"),
+            callback_after_eval=after_eval,
             deterministic=True,
             verbose=config.verbose,
         )

@@ -1,0 +1,163 @@
+"""agents.tuning: the Optuna study over TrainConfig, its trials, resumption and refusals."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+if not os.environ.get("CI"):  # CI installs the extra: there a missing Optuna fails collection
+    pytest.importorskip("optuna", reason='Optuna is not installed: pip install -e ".[tune]"')
+import optuna
+from optuna.trial import TrialState
+
+from agents.train_config import TrainConfig
+from agents.tuning import (
+    SYNTHETIC_VAL_SCENE,
+    PruneCallback,
+    TuneConfig,
+    _study,
+    overrides_for,
+    requeue_stale,
+    trial_config,
+    tune,
+    validation_scenes,
+)
+from benchmarks.cli.main import main as dilong
+from predictors.integrity import verify_json
+
+TINY = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1}
+
+
+def test_sampled_parameters_become_train_config_overrides() -> None:
+    got = overrides_for(
+        {"net_arch": "large", "normalize_obs": True, "horizon_steps": 8, "learning_rate": 2e-4},
+        base={"env_config": {"guidance": {"type": "path"}}, "n_envs": 8},
+        forecast="dilong",
+    )
+    assert got == {
+        "env_config": {"guidance": {"type": "path"}, "observation": {"horizon_steps": 8}},
+        "n_envs": 8,
+        "net_arch": [256, 256],
+        "normalize_obs_keys": ["robot", "agents", "forecast", "obstacles"],
+        "learning_rate": 2e-4,
+    }
+    # without a forecast there is no forecast key to normalise
+    assert "forecast" not in overrides_for({"normalize_obs": True}, forecast="none")["normalize_obs_keys"]
+    assert overrides_for({"normalize_obs": False})["normalize_obs_keys"] == []
+
+
+def test_a_trial_scales_the_curriculum_and_ends_on_an_evaluation(tmp_path: Path) -> None:
+    config = TuneConfig(out=str(tmp_path), forecast="cv", trial_steps=300_000, evals_per_trial=3)
+    tc = trial_config(config, {"n_steps": 256}, tmp_path / "t0", [SYNTHETIC_VAL_SCENE])
+    default = TrainConfig()
+    assert tc.eval_scenes == [SYNTHETIC_VAL_SCENE] and tc.n_eval_episodes == config.n_val_episodes
+    # 60 % of the trial, as 600k of the default 1M
+    assert tc.curriculum_steps == round(default.curriculum_steps / default.total_steps * 300_000)
+    # whole rollouts between evaluations, and the trial exactly three of those intervals long, so
+    # PPO (which trains whole rollouts) ends on the last evaluation; within a rollout of 300k
+    rollout = 256 * tc.n_envs
+    assert tc.eval_freq % rollout == 0 and tc.total_steps == 3 * tc.eval_freq
+    assert abs(tc.total_steps - 300_000) <= 3 * rollout
+    fixed = TuneConfig(out=str(tmp_path), forecast="cv", base={"curriculum_steps": 1234})
+    assert trial_config(fixed, {}, tmp_path / "t1", [SYNTHETIC_VAL_SCENE]).curriculum_steps == 1234
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"space": ["learning_rate", "lr"]}, "unknown hyperparameters to search ['lr']"),
+        ({"forecast": "none", "space": ["horizon_steps"]}, "needs a forecast"),
+        ({"base": {"seed": 3}}, "may not set ['seed']"),
+        ({"base": {"learning_rate": 1e-4}, "space": ["learning_rate"]}, "both fixed in base and searched"),
+        ({"base": {"learnign_rate": 1e-4}}, "unknown TrainConfig keys ['learnign_rate']"),
+        ({"trial_steps": 0}, "trial_steps must be at least 1"),
+    ],
+)
+def test_bad_study_settings_are_refused_by_name(tmp_path: Path, kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        TuneConfig(out=str(tmp_path), **kwargs)
+
+
+def test_validation_scenes_are_apart_from_training_and_test(tmp_path: Path) -> None:
+    assert validation_scenes(TuneConfig(out=str(tmp_path), forecast="cv")) == [SYNTHETIC_VAL_SCENE]
+    with pytest.raises(ValueError, match="default test scenes"):
+        validation_scenes(TuneConfig(out=str(tmp_path), forecast="cv", val_scenes=["synthetic:plaza-5"]))
+    with pytest.raises(ValueError, match="also training scenes"):
+        validation_scenes(TuneConfig(out=str(tmp_path), forecast="cv", val_scenes=["synthetic:plaza"]))
+
+
+def test_the_prune_callback_reports_each_evaluation_and_stops_a_pruned_trial() -> None:
+    reports: list[tuple[float, int]] = []
+    trial = SimpleNamespace(report=lambda v, s: reports.append((v, s)), should_prune=lambda: len(reports) > 1)
+    cb = PruneCallback(trial)
+    cb.parent = SimpleNamespace(_is_success_buffer=[True, False, False, True], num_timesteps=1000)
+    assert cb._on_step() is True and not cb.pruned
+    cb.parent = SimpleNamespace(_is_success_buffer=[False, False], num_timesteps=2000)
+    assert cb._on_step() is False and cb.pruned
+    assert reports == [(0.5, 1000), (0.0, 2000)] and cb.last_success == 0.0
+
+
+def test_a_tiny_study_runs_writes_its_summary_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "study"
+    config = TuneConfig(
+        out=str(out), forecast="none", base=TINY, space=["learning_rate", "net_arch"], n_trials=2,
+        trial_steps=256, evals_per_trial=1, n_val_episodes=2,
+    )  # fmt: skip
+    summary = tune(config, progress=False)
+    assert [t["state"] for t in summary["trials"]] == ["complete", "complete"]
+    assert all(0.0 <= t["success"] <= 1.0 for t in summary["trials"])
+    on_disk = verify_json(json.loads((out / "tuning.json").read_text()), out / "tuning.json")
+    assert on_disk["best"]["number"] in (0, 1)
+    # the best trial's overrides make a valid run config, and its run folder holds the trained model
+    best = on_disk["best"]
+    TrainConfig.from_dict({"forecast": "none", **best["overrides"]})
+    assert (out / "trials" / f"trial-{best['number']:03d}" / "model.zip").is_file()
+    run = json.loads((out / "trials" / "trial-000" / "train_config.json").read_text())
+    assert run["eval_scenes"] == [SYNTHETIC_VAL_SCENE] and run["config"]["total_steps"] == 256
+    # resumed with the study already at n_trials: nothing more runs
+    again = tune(config, progress=False)
+    assert len(again["trials"]) == 2
+    # the same folder with other settings is refused, naming what differs
+    other = TuneConfig(**{**config.to_dict(), "trial_steps": 512})
+    with pytest.raises(ValueError, match="trial_steps differ"):
+        tune(other, progress=False)
+
+
+def test_a_trial_left_running_by_a_dead_process_is_queued_again(tmp_path: Path) -> None:
+    config = TuneConfig(out=str(tmp_path), forecast="cv", space=["learning_rate"])
+    tmp_path.mkdir(exist_ok=True)
+    study = _study(config)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    trial = study.ask()
+    trial.suggest_float("learning_rate", 1e-4, 1e-3, log=True)
+    trial.set_user_attr("host", socket.gethostname())
+    trial.set_user_attr("pid", int(dead.stdout))
+    trial.set_user_attr("folder", str(tmp_path / "trials" / "trial-000"))
+    alive = study.ask()  # this process's own running trial stays as it is
+    alive.set_user_attr("host", socket.gethostname())
+    alive.set_user_attr("pid", os.getpid())
+    assert requeue_stale(config) == [trial.number]
+    trials = optuna.load_study(study_name="dilong-tune", storage=study._storage).get_trials()
+    states = {t.number: t.state for t in trials}
+    assert states[trial.number] == TrialState.FAIL and states[alive.number] == TrialState.RUNNING
+    queued = [t for t in trials if t.state == TrialState.WAITING]
+    assert len(queued) == 1 and queued[0].user_attrs["resume_folder"] == str(
+        tmp_path / "trials" / "trial-000"
+    )
+    assert queued[0].user_attrs["retry_of"] == trial.number
+
+
+def test_the_cli_refuses_an_unknown_hyperparameter_with_exit_2(tmp_path: Path, capsys) -> None:
+    code = dilong(["agent", "tune", "--out", str(tmp_path / "s"), "--space", "learning_rate,gama"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "unknown hyperparameters to search ['gama']" in err and err.count("\n") == 1
