@@ -105,7 +105,12 @@ class TuneConfig:
         clash = sorted(set(TRIAL_KEYS) & set(self.base))
         if clash:
             raise ValueError(f"base overrides may not set {clash}: the study sets them for every trial")
-        both = sorted(set(self.base) & set(self.space))
+        fixed = set(self.base)  # what base sets, by the names of the space
+        if "normalize_obs_keys" in self.base:
+            fixed.add("normalize_obs")
+        if "horizon_steps" in (self.base.get("env_config") or {}).get("observation", {}):
+            fixed.add("horizon_steps")
+        both = sorted(fixed & set(self.space))
         if both:
             raise ValueError(f"{both} are both fixed in base and searched: drop them from one")
         for name in ("n_trials", "trial_steps", "evals_per_trial", "n_val_episodes", "jobs"):

@@ -77,6 +77,7 @@ def test_a_trial_scales_the_curriculum_and_ends_on_an_evaluation(tmp_path: Path)
         ({"base": {"seed": 3}}, "may not set ['seed']"),
         ({"base": {"learning_rate": 1e-4}, "space": ["learning_rate"]}, "both fixed in base and searched"),
         ({"base": {"learnign_rate": 1e-4}}, "unknown TrainConfig keys ['learnign_rate']"),
+        ({"base": {"env_config": {"observation": {"horizon_steps": 8}}}}, "['horizon_steps'] are both fixed"),
         ({"trial_steps": 0}, "trial_steps must be at least 1"),
     ],
 )
