@@ -8,7 +8,11 @@
 - a **paired difference of rates** (policy a vs b on the same episodes): Tango's score interval
   for paired proportions (Statistics in Medicine 1998), which stays wide when the pairs agree
   (16 agreeing pairs: [-0.19, +0.19], not the bootstrap's [0, 0]; Newcombe's hybrid interval
-  also collapses to [0, 0] there when half the episodes succeed).
+  also collapses to [0, 0] there when half the episodes succeed);
+- a **difference of rates on independent episodes** (e.g. two policies' successes pooled over
+  their training seeds, each seed scored on the same manifest): Newcombe's hybrid score interval
+  from the two Wilson intervals (Statistics in Medicine 1998, method 10). It treats the samples as
+  independent, so it is wider than a paired interval would be on episodes that are shared.
 """
 
 from __future__ import annotations
@@ -96,3 +100,18 @@ def paired_rate_difference(
     lo = -1.0 if score(-1 + eps) <= z else optimize.brentq(lambda d: score(d) - z, -1 + eps, diff)
     hi = 1.0 if score(1 - eps) >= -z else optimize.brentq(lambda d: score(d) + z, diff, 1 - eps)
     return diff, [min(float(lo), diff), max(float(hi), diff)]
+
+
+def rate_difference(
+    successes_a: int, n_a: int, successes_b: int, n_b: int, level: float = 0.95
+) -> tuple[float, list[float]] | None:
+    """(p_a - p_b, Newcombe's hybrid score interval) for two independent proportions; None if a
+    sample is empty."""
+    wa, wb = wilson_interval(successes_a, n_a, level), wilson_interval(successes_b, n_b, level)
+    if wa is None or wb is None:
+        return None
+    pa, pb = successes_a / n_a, successes_b / n_b
+    diff = pa - pb
+    lo = diff - math.sqrt((pa - wa[0]) ** 2 + (wb[1] - pb) ** 2)
+    hi = diff + math.sqrt((wa[1] - pa) ** 2 + (pb - wb[0]) ** 2)
+    return diff, [max(-1.0, lo), min(1.0, hi)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.intervals import mean_interval, paired_rate_difference, wilson_interval
+from agents.intervals import mean_interval, paired_rate_difference, rate_difference, wilson_interval
 
 
 def test_wilson_known_values_and_edges() -> None:
@@ -55,3 +55,17 @@ def test_paired_difference_covers_and_reflects_discordant_pairs() -> None:
     assert 0.90 <= hits / 300 <= 0.99
     with pytest.raises(ValueError, match="equal lengths"):
         paired_rate_difference([True], [True, False])
+
+
+def test_independent_rate_difference_matches_newcombe_and_stays_wide_when_equal() -> None:
+    # Newcombe (1998), Table II, example (a): 56/70 - 48/80, method 10 gives [0.0524, 0.3339]
+    diff, (lo, hi) = rate_difference(56, 70, 48, 80)
+    assert diff == pytest.approx(0.2)
+    assert (lo, hi) == (pytest.approx(0.0524, abs=1e-4), pytest.approx(0.3339, abs=1e-4))
+    # two equal rates: centred on 0, not degenerate; and more episodes narrow it
+    d0, (l0, h0) = rate_difference(60, 123, 60, 123)
+    h1 = rate_difference(180, 369, 180, 369)[1][1]
+    assert d0 == 0 and l0 == pytest.approx(-h0) and h0 > h1 > 0.05
+    # at the edges the interval stays within [-1, 1]
+    assert rate_difference(10, 10, 0, 10)[1][1] <= 1.0 and rate_difference(0, 5, 5, 5)[1][0] >= -1.0
+    assert rate_difference(0, 0, 1, 2) is None
