@@ -118,8 +118,8 @@ def cmd_agent_tune(args: argparse.Namespace) -> int:
     )
     head = ["trial", "state", "val success", "train success", "wall (s)", *config.space]
     table = [
-        [t["number"], t["state"], _fmt(t["success"]), _fmt(t["train_success"]), _fmt(t["wall_s"], 0),
-         *(_fmt(t["params"].get(name)) for name in config.space)]
+        [f"{t['number']} (defaults)" if t.get("defaults") else t["number"], t["state"], _fmt(t["success"]),
+         _fmt(t["train_success"]), _fmt(t["wall_s"], 0), *(_fmt(t["params"].get(p)) for p in config.space)]
         for t in rows
     ]  # fmt: skip
     print(format_table(head, table))

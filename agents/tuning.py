@@ -291,6 +291,40 @@ def _check_study(config: TuneConfig) -> None:
         atomic_write_json(saved, config.to_dict())
 
 
+def default_params(config: TuneConfig) -> dict[str, Any]:
+    """The searched parameters' values in the study's base config (TrainConfig's defaults under
+    ``base``), so the first trial measures the defaults; floats clipped into the searched range
+    (``ent_coef`` 0 becomes the range's 1e-6), a choice left out when the default is not one."""
+    from dilong_env.config import DEFAULT_CONFIG
+
+    base = TrainConfig.from_dict({"forecast": config.forecast, **config.base})
+    observation = {**DEFAULT_CONFIG["observation"], **(base.env_config.get("observation") or {})}
+    current = {
+        **{name: getattr(base, name) for name in SPACE if hasattr(base, name)},
+        "net_arch": next((k for k, v in NET_ARCHS.items() if v == list(base.net_arch)), None),
+        "normalize_obs": bool(base.normalize_obs_keys),
+        "horizon_steps": observation["horizon_steps"],
+    }
+    values: dict[str, Any] = {}
+    for name in config.space:
+        kind, *spec = SPACE[name]
+        value = current[name]
+        if kind in ("log", "float"):
+            values[name] = min(max(float(value), spec[0]), spec[1])
+        elif value in spec[0]:
+            values[name] = value
+    return values
+
+
+def enqueue_defaults(study: Any, config: TuneConfig) -> bool:
+    """Queue the defaults as a trial once per study (a baseline in its table); whether it did."""
+    if study.user_attrs.get("defaults_enqueued"):
+        return False
+    study.enqueue_trial(default_params(config), user_attrs={"defaults": True})
+    study.set_user_attr("defaults_enqueued", True)
+    return True
+
+
 def requeue_stale(config: TuneConfig) -> list[int]:
     """Trials left RUNNING by a process of this host that is gone: mark them failed and queue their
     parameters again, the new trial resuming the old one's run folder. Returns their numbers."""
@@ -394,6 +428,7 @@ def tune(config: TuneConfig, data_root: str | None = None, progress: bool = True
     val = validation_scenes(config, data_root)
     _check_study(config)
     study = _study(config)
+    enqueue_defaults(study, config)
     stale = requeue_stale(config)
     if stale:
         log.warning("trials %s were left running by a process that is gone: queued again, resuming", stale)
@@ -452,6 +487,7 @@ def write_summary(config: TuneConfig, study: Any) -> dict[str, Any]:
             "train_success": t.user_attrs.get("train_success"),
             "wall_s": t.user_attrs.get("wall_s"),
             "retry_of": t.user_attrs.get("retry_of"),
+            "defaults": bool(t.user_attrs.get("defaults")),
         }
         for t in study.get_trials(deepcopy=False)
     ]

@@ -23,6 +23,7 @@ from agents.tuning import (
     PruneCallback,
     TuneConfig,
     _study,
+    default_params,
     overrides_for,
     requeue_stale,
     trial_config,
@@ -113,6 +114,13 @@ def test_a_tiny_study_runs_writes_its_summary_and_resumes(tmp_path: Path) -> Non
     )  # fmt: skip
     summary = tune(config, progress=False)
     assert [t["state"] for t in summary["trials"]] == ["complete", "complete"]
+    # the first trial measures the defaults: TrainConfig's, under the study's base
+    first = summary["trials"][0]
+    assert first["defaults"] and first["params"] == {
+        "learning_rate": TrainConfig().learning_rate,
+        "net_arch": "medium",
+    }
+    assert not summary["trials"][1]["defaults"]
     assert all(0.0 <= t["success"] <= 1.0 for t in summary["trials"])
     on_disk = verify_json(json.loads((out / "tuning.json").read_text()), out / "tuning.json")
     assert on_disk["best"]["number"] in (0, 1)
@@ -129,6 +137,18 @@ def test_a_tiny_study_runs_writes_its_summary_and_resumes(tmp_path: Path) -> Non
     other = TuneConfig(**{**config.to_dict(), "trial_steps": 512})
     with pytest.raises(ValueError, match="trial_steps differ"):
         tune(other, progress=False)
+
+
+def test_default_params_are_the_base_config_clipped_into_the_space(tmp_path: Path) -> None:
+    observation = {"observation": {"horizon_steps": 8}}
+    space = ["ent_coef", "log_std_init", "horizon_steps", "normalize_obs", "gamma", "net_arch"]
+    config = TuneConfig(out=str(tmp_path), base={"env_config": observation}, space=space[:2] + space[3:])
+    # ent_coef 0 is below the log range: its low end
+    assert default_params(config) == {
+        "ent_coef": 1e-6, "log_std_init": -1.0, "normalize_obs": False, "gamma": 0.99, "net_arch": "medium",
+    }  # fmt: skip
+    # the observed horizon comes from the env's defaults unless base sets it (then it is not searched)
+    assert default_params(TuneConfig(out=str(tmp_path), space=["horizon_steps"])) == {"horizon_steps": 30}
 
 
 def test_a_trial_left_running_by_a_dead_process_is_queued_again(tmp_path: Path) -> None:
