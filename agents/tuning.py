@@ -221,9 +221,10 @@ def validation_scenes(config: TuneConfig, data_root: str | None = None) -> list[
 class PruneCallback(BaseCallback):
     """Reports each held-apart evaluation's success rate to the Optuna trial; stops a pruned one."""
 
-    def __init__(self, trial: Any):
+    def __init__(self, trial: Any, final_steps: int | None = None):
         super().__init__()
         self.trial = trial
+        self.final_steps = final_steps  # the trial's length: its last evaluation is scored, not pruned
         self.pruned = False
         self.last_success: float | None = None
 
@@ -232,7 +233,10 @@ class PruneCallback(BaseCallback):
         if not successes:  # the env's final info carries is_success; without it nothing to report
             return True
         self.last_success = float(np.mean(successes))
-        self.trial.report(self.last_success, int(self.parent.num_timesteps))
+        steps = int(self.parent.num_timesteps)
+        self.trial.report(self.last_success, steps)
+        if self.final_steps is not None and steps >= self.final_steps:
+            return True
         if self.trial.should_prune():
             self.pruned = True
             return False
@@ -370,7 +374,7 @@ def _objective(config: TuneConfig, val_scenes: list[str], data_root: str | None)
         tc = trial_config(config, params, folder, val_scenes)
         if data_root is not None and tc.data_root is None:
             tc.data_root = data_root
-        pruning = PruneCallback(trial)
+        pruning = PruneCallback(trial, final_steps=tc.total_steps)
         start = time.perf_counter()
         train(tc, progress=False, resume=True, after_eval=pruning)
         trial.set_user_attr("wall_s", round(time.perf_counter() - start, 1))

@@ -104,6 +104,10 @@ def test_the_prune_callback_reports_each_evaluation_and_stops_a_pruned_trial() -
     cb.parent = SimpleNamespace(_is_success_buffer=[False, False], num_timesteps=2000)
     assert cb._on_step() is False and cb.pruned
     assert reports == [(0.5, 1000), (0.0, 2000)] and cb.last_success == 0.0
+    # the trial's last evaluation is its score: reported, never pruned
+    last = PruneCallback(trial, final_steps=3000)
+    last.parent = SimpleNamespace(_is_success_buffer=[True], num_timesteps=3000)
+    assert last._on_step() is True and not last.pruned and reports[-1] == (1.0, 3000)
 
 
 def test_a_tiny_study_runs_writes_its_summary_and_resumes(tmp_path: Path) -> None:
