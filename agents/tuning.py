@@ -472,10 +472,37 @@ def _best(study: Any) -> Any:
     return max(complete, key=lambda t: t.value) if complete else None
 
 
+#: TrainConfig fields that ``dilong agent train`` takes as flags (its --overrides refuses them).
+FLAG_FIELDS = {"scenes": "--scenes", "n_envs": "--n-envs", "workers": "--workers",
+               "env_config": "--env-config", "algo": "--algo", "residual": "--residual",
+               "residual_scale": "--residual-scale", "data_root": "--data-root"}  # fmt: skip
+
+
+def train_command(forecast: str, overrides: dict[str, Any]) -> str:
+    """The ``dilong agent train`` command line of a config: flags where the CLI has them, the rest
+    as --overrides JSON, each shell-quoted."""
+    import json
+    import shlex
+
+    parts = ["dilong", "agent", "train", "--forecast", forecast]
+    rest = {}
+    for key, value in overrides.items():
+        flag = FLAG_FIELDS.get(key)
+        if flag is None:
+            rest[key] = value
+        elif key == "env_config":
+            parts += [flag, shlex.quote(json.dumps(value))]
+        elif key == "scenes":
+            parts += [flag, *(shlex.quote(str(v)) for v in value)]
+        else:
+            parts += [flag, shlex.quote(str(value))]
+    if rest:
+        parts += ["--overrides", shlex.quote(json.dumps(rest))]
+    return " ".join(parts)
+
+
 def write_summary(config: TuneConfig, study: Any) -> dict[str, Any]:
     """``tuning.json``: every trial, the best one, parameter importances and the command to train it."""
-    import json
-
     import optuna
 
     from predictors.atomic import atomic_write_json
@@ -504,8 +531,7 @@ def write_summary(config: TuneConfig, study: Any) -> dict[str, Any]:
             "success": best.value,
             "params": best.params,
             "overrides": overrides,
-            "command": f"dilong agent train --forecast {config.forecast} "
-            f"--overrides '{json.dumps(overrides)}'",
+            "command": train_command(config.forecast, overrides),
         }
         complete = [t for t in trials if t["state"] == "complete"]
         if len(complete) >= 4 and len(config.space) > 1:

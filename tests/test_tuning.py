@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import socket
 import subprocess
 import sys
@@ -26,11 +27,13 @@ from agents.tuning import (
     default_params,
     overrides_for,
     requeue_stale,
+    train_command,
     trial_config,
     tune,
     validation_scenes,
 )
 from benchmarks.cli.main import main as dilong
+from predictors.cli import json_object
 from predictors.integrity import verify_json
 
 TINY = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1}
@@ -179,6 +182,22 @@ def test_a_trial_left_running_by_a_dead_process_is_queued_again(tmp_path: Path) 
         tmp_path / "trials" / "trial-000"
     )
     assert queued[0].user_attrs["retry_of"] == trial.number
+
+
+def test_the_best_trial_command_is_one_the_train_cli_accepts(tmp_path: Path) -> None:
+    from agents.cli import _new_config
+    from benchmarks.cli.main import build_parser
+
+    overrides = overrides_for(
+        {"horizon_steps": 8, "learning_rate": 2e-4},
+        base={"n_envs": 8, "scenes": ["synthetic:plaza"], "env_config": {"guidance": {"type": "path"}}},
+    )
+    command = train_command("dilong", overrides)
+    argv = [*shlex.split(command)[1:], "--out", str(tmp_path / "run")]
+    args = build_parser().parse_args(argv)
+    config = _new_config(args, json_object(args.overrides, "--overrides"))
+    assert config.n_envs == 8 and config.learning_rate == 2e-4 and config.scenes == ["synthetic:plaza"]
+    assert config.env_config == {"guidance": {"type": "path"}, "observation": {"horizon_steps": 8}}
 
 
 def test_the_cli_refuses_an_unknown_hyperparameter_with_exit_2(tmp_path: Path, capsys) -> None:
