@@ -170,7 +170,7 @@ def trial_config(
         data["curriculum_steps"] = max(1, round(share * config.trial_steps))
     # a whole number of rollouts between evaluations and the trial exactly that many intervals long
     # (``trial_steps`` rounded to them), so its last evaluation scores the policy it ends with
-    rollout = int(data.get("n_steps", full.n_steps)) * int(data.get("n_envs", full.n_envs))
+    rollout = full.n_steps * full.n_envs
     every = max(1, round(config.trial_steps / (config.evals_per_trial * rollout))) * rollout
     return TrainConfig.from_dict(
         {
@@ -277,11 +277,15 @@ def _check_study(config: TuneConfig) -> None:
     """Refuse a study folder made with other settings (its trials would not compare)."""
     import json
 
+    from predictors.integrity import sign_json, verify_json
+
     out = Path(config.out)
     saved = out / "tune_config.json"
     mine = {k: v for k, v in config.to_dict().items() if k not in ("n_trials", "jobs")}
     if saved.is_file():
-        theirs = {k: v for k, v in json.loads(saved.read_text()).items() if k not in ("n_trials", "jobs")}
+        # checked when read back; required=False takes a study folder written before it was signed
+        stored = verify_json(json.loads(saved.read_text()), saved, required=False)
+        theirs = {k: v for k, v in stored.items() if k not in ("n_trials", "jobs")}
         if theirs != mine:
             diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise ValueError(
@@ -292,7 +296,7 @@ def _check_study(config: TuneConfig) -> None:
         from predictors.atomic import atomic_write_json
 
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(saved, config.to_dict())
+        atomic_write_json(saved, sign_json(config.to_dict()))
 
 
 def default_params(config: TuneConfig) -> dict[str, Any]:
@@ -329,13 +333,12 @@ def enqueue_defaults(study: Any, config: TuneConfig) -> bool:
     return True
 
 
-def requeue_stale(config: TuneConfig) -> list[int]:
-    """Trials left RUNNING by a process of this host that is gone: mark them failed and queue their
-    parameters again, the new trial resuming the old one's run folder. Returns their numbers."""
-    import optuna
+def requeue_stale(study: Any) -> list[int]:
+    """Trials of ``study`` left RUNNING by a process of this host that is gone: mark them failed and
+    queue their parameters again, the new trial resuming the old one's run folder. Returns their
+    numbers."""
     from optuna.trial import TrialState
 
-    study = optuna.load_study(study_name="dilong-tune", storage=_storage(Path(config.out)))
     stale = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         host, pid = t.user_attrs.get("host"), t.user_attrs.get("pid")
@@ -378,7 +381,7 @@ def _objective(config: TuneConfig, val_scenes: list[str], data_root: str | None)
         start = time.perf_counter()
         train(tc, progress=False, resume=True, after_eval=pruning)
         trial.set_user_attr("wall_s", round(time.perf_counter() - start, 1))
-        trial.set_user_attr("train_success", _train_success(folder))
+        trial.set_user_attr("train_success", _train_success(folder, tc.total_steps))
         if pruning.pruned:
             raise optuna.TrialPruned()
         if pruning.last_success is None:
@@ -388,15 +391,15 @@ def _objective(config: TuneConfig, val_scenes: list[str], data_root: str | None)
     return objective
 
 
-def _train_success(folder: Path, share: float = 0.1) -> float | None:
-    """Success rate of the last ``share`` of a run's training episodes (its logs/episodes.csv)."""
-    import csv
+def _train_success(folder: Path, until: int, share: float = 0.1) -> float | None:
+    """Success rate of the last ``share`` of a run's training episodes up to ``until`` env steps
+    (its logs/episodes.csv)."""
+    from agents.callbacks import read_episode_log
 
     path = folder / "logs" / "episodes.csv"
     if not path.is_file():
         return None
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
+    rows = read_episode_log(path, until)
     if not rows:
         return None
     tail = rows[-max(1, int(len(rows) * share)) :]
@@ -433,7 +436,7 @@ def tune(config: TuneConfig, data_root: str | None = None, progress: bool = True
     _check_study(config)
     study = _study(config)
     enqueue_defaults(study, config)
-    stale = requeue_stale(config)
+    stale = requeue_stale(study)
     if stale:
         log.warning("trials %s were left running by a process that is gone: queued again, resuming", stale)
     bar = tqdm(

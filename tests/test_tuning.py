@@ -140,6 +140,15 @@ def test_a_tiny_study_runs_writes_its_summary_and_resumes(tmp_path: Path) -> Non
     # resumed with the study already at n_trials: nothing more runs
     again = tune(config, progress=False)
     assert len(again["trials"]) == 2
+    # the study's settings are checksummed: an edited tune_config.json is refused, naming it
+    saved = out / "tune_config.json"
+    edited = json.loads(saved.read_text())
+    edited["val_seed"] = 7
+    good = saved.read_text()
+    saved.write_text(json.dumps(edited))
+    with pytest.raises(ValueError, match=r"tune_config\.json is damaged or was edited"):
+        tune(config, progress=False)
+    saved.write_text(good)
     # the same folder with other settings is refused, naming what differs
     other = TuneConfig(**{**config.to_dict(), "trial_steps": 512})
     with pytest.raises(ValueError, match="trial_steps differ"):
@@ -173,7 +182,7 @@ def test_a_trial_left_running_by_a_dead_process_is_queued_again(tmp_path: Path) 
     alive = study.ask()  # this process's own running trial stays as it is
     alive.set_user_attr("host", socket.gethostname())
     alive.set_user_attr("pid", os.getpid())
-    assert requeue_stale(config) == [trial.number]
+    assert requeue_stale(study) == [trial.number]
     trials = optuna.load_study(study_name="dilong-tune", storage=study._storage).get_trials()
     states = {t.number: t.state for t in trials}
     assert states[trial.number] == TrialState.FAIL and states[alive.number] == TrialState.RUNNING
