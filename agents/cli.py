@@ -21,6 +21,12 @@ if TYPE_CHECKING:
 #: ``dilong agent train`` flags that fix a run's settings: a resumed run takes them from its folder.
 RUN_SETTING_FLAGS = ("algo", "forecast", "scenes", "eval_episodes", "n_envs", "seed", "residual",
                      "residual_scale", "env_config")  # fmt: skip
+#: TrainConfig fields ``dilong agent train`` sets from its own flags (so --overrides may not).
+TRAIN_FLAGS = {"algo": "--algo", "forecast": "--forecast", "scenes": "--scenes",
+               "eval_episodes": "--eval-episodes", "n_envs": "--n-envs", "workers": "--workers",
+               "total_steps": "--steps", "seed": "--seed", "out": "--out", "data_root": "--data-root",
+               "env_config": "--env-config", "residual": "--residual",
+               "residual_scale": "--residual-scale"}  # fmt: skip
 
 
 def cmd_agent_train(args: argparse.Namespace) -> int:
@@ -118,8 +124,9 @@ def cmd_agent_tune(args: argparse.Namespace) -> int:
     )
     head = ["trial", "state", "val success", "train success", "wall (s)", *config.space]
     table = [
-        [f"{t['number']} (defaults)" if t.get("defaults") else t["number"], t["state"], _fmt(t["success"]),
-         _fmt(t["train_success"]), _fmt(t["wall_s"], 0), *(_fmt(t["params"].get(p)) for p in config.space)]
+        [f"{t['number']} (defaults)" if t.get("defaults") else t["number"], t["state"], t["success"],
+         t["train_success"], None if t["wall_s"] is None else round(t["wall_s"]),
+         *(t["params"].get(p) for p in config.space)]
         for t in rows
     ]  # fmt: skip
     print(format_table(head, table))
@@ -133,18 +140,6 @@ def cmd_agent_tune(args: argparse.Namespace) -> int:
         print("importance: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["importance"].items()))
     print(f"study and trials in {args.out}")
     return 0
-
-
-def _fmt(value: object, digits: int = 3) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return (
-            f"{value:.{digits}g}"
-            if abs(value) < 1e-2 and value
-            else f"{value:.{digits}f}".rstrip("0").rstrip(".")
-        )
-    return str(value)
 
 
 def cmd_agent_eval(args: argparse.Namespace) -> int:

@@ -475,22 +475,18 @@ def _best(study: Any) -> Any:
     return max(complete, key=lambda t: t.value) if complete else None
 
 
-#: TrainConfig fields that ``dilong agent train`` takes as flags (its --overrides refuses them).
-FLAG_FIELDS = {"scenes": "--scenes", "n_envs": "--n-envs", "workers": "--workers",
-               "env_config": "--env-config", "algo": "--algo", "residual": "--residual",
-               "residual_scale": "--residual-scale", "data_root": "--data-root"}  # fmt: skip
-
-
 def train_command(forecast: str, overrides: dict[str, Any]) -> str:
     """The ``dilong agent train`` command line of a config: flags where the CLI has them, the rest
     as --overrides JSON, each shell-quoted."""
     import json
     import shlex
 
+    from agents.cli import TRAIN_FLAGS
+
     parts = ["dilong", "agent", "train", "--forecast", forecast]
     rest = {}
     for key, value in overrides.items():
-        flag = FLAG_FIELDS.get(key)
+        flag = TRAIN_FLAGS.get(key)
         if flag is None:
             rest[key] = value
         elif key == "env_config":

@@ -209,6 +209,26 @@ def test_the_best_trial_command_is_one_the_train_cli_accepts(tmp_path: Path) -> 
     assert config.env_config == {"guidance": {"type": "path"}, "observation": {"horizon_steps": 8}}
 
 
+def test_train_flags_are_exactly_the_fields_the_train_cli_refuses_in_overrides(tmp_path: Path) -> None:
+    import dataclasses
+
+    from agents.cli import TRAIN_FLAGS, _new_config
+    from benchmarks.cli.main import build_parser
+
+    args = build_parser().parse_args(["agent", "train", "--out", str(tmp_path / "run")])
+    refused = set()
+    for f in dataclasses.fields(TrainConfig):
+        try:
+            _new_config(args, {f.name: getattr(TrainConfig(), f.name)})
+        except ValueError as exc:
+            if "may not set" in str(exc):
+                refused.add(f.name)
+    assert refused == set(TRAIN_FLAGS)
+    train = build_parser()._subparsers._group_actions[0].choices["agent"]._subparsers._group_actions[0]
+    options = {o for a in train.choices["train"]._actions for o in a.option_strings}
+    assert set(TRAIN_FLAGS.values()) <= options
+
+
 def test_the_cli_refuses_an_unknown_hyperparameter_with_exit_2(tmp_path: Path, capsys) -> None:
     code = dilong(["agent", "tune", "--out", str(tmp_path / "s"), "--space", "learning_rate,gama"])
     assert code == 2
