@@ -73,15 +73,14 @@ def compare(groups: dict[str, list[list[bool]]], reference: str, level: float = 
             ],
             "pooled": {"rate": k / n, "ci": _interval(wilson_interval(k, n, level)), "k": k, "n": n},
         }
-    ref = groups[reference]
-    kr, nr = sum(sum(s) for s in ref), sum(len(s) for s in ref)
+    ref = out["groups"][reference]["pooled"]
     for label, seeds in groups.items():
         if label == reference:
             continue
-        k, n = sum(sum(s) for s in seeds), sum(len(s) for s in seeds)
-        diff, ci = rate_difference(k, n, kr, nr, level)
+        pooled = out["groups"][label]["pooled"]
+        diff, ci = rate_difference(pooled["k"], pooled["n"], ref["k"], ref["n"], level)
         paired = []
-        for a, b in zip(seeds, ref, strict=False):
+        for a, b in zip(seeds, groups[reference], strict=False):
             d, pci = paired_rate_difference(a, b, level)
             paired.append({"diff": d, "ci": _interval(pci)})
         out["differences"][label] = {"pooled": {"diff": diff, "ci": _interval(ci)}, "paired_by_seed": paired}
