@@ -54,6 +54,7 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from agents.callbacks import (
@@ -189,7 +190,7 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
         "optimizer_kwargs": {"foreach": True},
     }
     common = {
-        "learning_rate": config.learning_rate,
+        "learning_rate": _learning_rate(config),
         "gamma": config.gamma,
         "batch_size": config.batch_size,
         "policy_kwargs": policy_kwargs,
@@ -216,6 +217,17 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
         learning_starts=config.learning_starts,
         **common,
     )
+
+
+def _learning_rate(config: TrainConfig) -> float | LinearSchedule:
+    """The rate SB3 gets: a number, or a schedule of the run's progress (1 at the start, 0 at the end).
+
+    SB3 counts a resumed run's progress against its whole ``total_steps``, so the schedule goes on
+    where the checkpoint left it.
+    """
+    if config.learning_rate_schedule == "linear":
+        return LinearSchedule(config.learning_rate, 0.0, 1.0)
+    return config.learning_rate
 
 
 def _forecast_setting(config: TrainConfig) -> str:

@@ -29,6 +29,8 @@ FORECASTS: dict[str, tuple[str, str]] = {
 }
 #: Observation keys VecNormalize may standardise (masks and weights are read as they are).
 NORMALIZABLE_KEYS = ("robot", "agents", "forecast", "obstacles")
+#: Learning-rate schedules a run may use (TrainConfig.learning_rate_schedule).
+LR_SCHEDULES = ("constant", "linear")
 #: Env config keys TrainConfig sets itself (so env_config may not override them).
 OWNED_KEYS = ("scene", "data_root", "predictor")
 #: Env settings a training run uses unless its ``env_config`` sets them (merged under it, key by
@@ -100,6 +102,10 @@ class TrainConfig:
     residual: str | None = None
     residual_scale: float = 1.0
     learning_rate: float = 3e-4
+    # "constant", or "linear": decayed linearly to 0 at total_steps (rl-zoo3's ``lin_`` schedules),
+    # so the last updates make small steps and the policy a run ends with is less a matter of where
+    # a noisy update happened to leave it
+    learning_rate_schedule: str = "constant"
     gamma: float = 0.99
     gae_lambda: float = 0.95  # PPO: GAE lambda
     ent_coef: float = 0.0  # PPO: entropy bonus
@@ -136,6 +142,11 @@ class TrainConfig:
             self.eval_scenes = [self.eval_scenes]
         if not self.scenes:
             raise ValueError("scenes must name at least one scene id or glob")
+        if self.learning_rate_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"learning_rate_schedule must be one of {list(LR_SCHEDULES)}, "
+                f"got {self.learning_rate_schedule!r}"
+            )
         if self.start_method not in ("forkserver", "spawn"):
             raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {self.start_method!r}")
         if self.bc_teacher is not None and self.bc_teacher not in POLICIES:

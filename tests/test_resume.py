@@ -144,3 +144,26 @@ def test_the_curriculum_takes_up_its_schedule_where_a_run_resumes() -> None:
     assert resumed.horizon() is None
     with pytest.raises(ValueError, match="done_steps >= 0"):
         GoalCurriculum(env, 5.0, 1000, done_steps=-1)
+
+
+def test_a_linear_learning_rate_falls_to_zero_and_a_resumed_run_goes_on_along_it(tmp_path: Path) -> None:
+    def rates(run: Path) -> list[tuple[int, float]]:
+        rows = []
+        for path in sorted((run / "logs").glob("progress*.csv")):
+            with open(path, newline="") as f:
+                rows += [
+                    (int(r["time/total_timesteps"]), float(r["train/learning_rate"]))
+                    for r in csv.DictReader(f)
+                    if r.get("train/learning_rate")
+                ]
+        return sorted(rows)
+
+    linear = {"learning_rate": 1e-3, "learning_rate_schedule": "linear"}
+    run = train(_config(tmp_path, 2 * ROLLOUT, **linear), progress=False)
+    train(_config(tmp_path, 4 * ROLLOUT, **linear), progress=False, resume=True)
+    # SB3 logs an update's rate at the next rollout's dump: the updates after rollout 1 of 2 (progress
+    # remaining 1/2) and, resumed, after rollout 3, counted against the run's whole 4 rollouts (1/4)
+    assert rates(run) == [(2 * ROLLOUT, pytest.approx(5e-4)), (4 * ROLLOUT, pytest.approx(2.5e-4))]
+    assert PPO.load(run / "model.zip").policy.optimizer.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="learning_rate_schedule must be one of"):
+        TrainConfig(learning_rate_schedule="cosine")
