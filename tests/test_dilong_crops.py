@@ -14,6 +14,7 @@ from predictors.dilong.crops import (
     SceneMaps,
     crop_batch,
     crop_labels,
+    heading_rotations,
     mode_map,
     to_cells,
     to_meters,
@@ -77,6 +78,82 @@ def test_per_item_augmentations_broadcast() -> None:
     together = to_cells(xy, centres, SPEC, augs)
     for i in range(8):
         np.testing.assert_allclose(together[i], to_cells(xy[i], centres[i], SPEC, i), atol=1e-12)
+
+
+# --------------------------------------------------------------------------- heading frame
+ALIGNED = CropSpec(grid=32, meters_per_cell=1.0, heading_aligned=True)
+
+
+def test_heading_rotations_turn_the_observed_heading_up_the_crop() -> None:
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(-np.pi, np.pi, 20)
+    heading = np.stack([np.cos(angles), np.sin(angles)], -1)
+    start = rng.uniform(-20, 20, (20, 2))
+    obs = start[:, None] + np.linspace(0, 4.0, 5)[None, :, None] * heading[:, None]  # 4 m in 5 steps
+    rot = heading_rotations(obs, ALIGNED)
+    assert rot.shape == (20, 2, 2)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12)
+    np.testing.assert_allclose(
+        rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(2), (20, 2, 2)), atol=1e-12
+    )
+    np.testing.assert_allclose((rot @ heading[..., None])[..., 0], np.tile([0.0, -1.0], (20, 1)), atol=1e-12)
+    cells = to_cells(obs, obs[:, -1], ALIGNED, rotation=rot)
+    np.testing.assert_allclose(cells[:, :, 0], 16.0, atol=1e-9)  # the track runs up the centre column
+    assert (np.diff(cells[:, :, 1], axis=1) < 0).all()
+    # standing still (0.3 m of jitter) or not aligned: the world's axes
+    still = start[:, None] + rng.uniform(-0.1, 0.1, (20, 5, 2))
+    np.testing.assert_array_equal(heading_rotations(still, ALIGNED), np.broadcast_to(np.eye(2), (20, 2, 2)))
+    assert heading_rotations(obs, SPEC) is None
+
+
+@pytest.mark.parametrize("aug", [0, 4])
+def test_round_trip_with_rotation_and_mirror(aug: int) -> None:
+    rng = np.random.default_rng(aug)
+    obs = np.cumsum(rng.normal(size=(5, 5, 2)), axis=1) * 2
+    rot = heading_rotations(obs, ALIGNED)
+    xy = rng.uniform(-100, 200, size=(5, 7, 3, 2))
+    back = to_meters(
+        to_cells(xy, obs[:, -1], ALIGNED, np.full(5, aug), rot), obs[:, -1], ALIGNED, np.full(5, aug), rot
+    )
+    np.testing.assert_allclose(back, xy, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("quarter", range(4))
+def test_a_crop_turned_by_a_quarter_is_the_plain_crop_turned(quarter: int) -> None:
+    # walking right (+x) points up after np.rot90's quarter turn, which is augmentation 1
+    maps = block_maps()
+    centres = np.array([[21.5, 11.0], [30.25, 5.75], [12.0, 20.5], [25.0, 14.0]])
+    heading = [np.array([0.0, -1.0]), np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([-1.0, 0.0])][
+        quarter
+    ]
+    obs = centres[:, None] + (np.arange(5) - 4.0)[None, :, None] * heading
+    rot = heading_rotations(obs, ALIGNED)
+    np.testing.assert_allclose(rot, np.broadcast_to(Augmentation.MATRICES[quarter], (4, 2, 2)), atol=1e-12)
+    turned = crop_labels(maps, ["toy:block"] * 4, centres, ALIGNED, rotation=rot)
+    plain = crop_labels(maps, ["toy:block"] * 4, centres, SPEC)
+    for i in range(4):
+        assert np.array_equal(turned[i], Augmentation.apply_image(plain[i], quarter)), i
+
+
+def test_a_point_on_a_structure_stays_on_it_in_a_turned_crop() -> None:
+    maps = block_maps()
+    rng = np.random.default_rng(4)
+    centres = rng.uniform(10, 35, (16, 2))
+    angles = rng.uniform(-np.pi, np.pi, 16)
+    obs = (
+        centres[:, None]
+        + (np.arange(5) - 4.0)[None, :, None] * np.stack([np.cos(angles), np.sin(angles)], -1)[:, None]
+    )
+    rot = heading_rotations(obs, ALIGNED)
+    for aug in (0, 4):
+        crops = crop_labels(maps, ["toy:block"] * 16, centres, ALIGNED, np.full(16, aug), rot)
+        # >= 1 m inside the block: a turned cell's centre is within 0.71 m of any point in it, and
+        # the world-aligned square there is then mostly block
+        for point in ([21.5, 11.0], [21.2, 11.0], [21.8, 11.0]):
+            cells = to_cells(np.array(point), centres, ALIGNED, np.full(16, aug), rot)
+            for i, (x, y) in enumerate(cells):
+                if 0 <= x < 32 and 0 <= y < 32:
+                    assert crops[i, int(np.floor(y)), int(np.floor(x))] == STRUCTURE, (aug, point, i)
 
 
 # --------------------------------------------------------------------------- crops
@@ -267,3 +344,24 @@ def test_real_sdd_dataset(data_root, cache_dir) -> None:
     )
     crop = labels.reshape(len(ds), windows.obs_len)[:, :k].ravel()
     assert (crop == full).mean() > 0.9  # 0.945 measured
+
+
+def test_heading_aligned_items_point_up_and_are_only_mirrored() -> None:
+    windows = toy_windows(40)
+    ds = WindowDataset(windows, block_maps(), ALIGNED, augment=True, seed=2)
+    seen = set()
+    for epoch in range(3):
+        ds.set_epoch(epoch)
+        seen |= set(ds.augmentations(range(40)).tolist())
+    assert seen == {0, 4}
+    batch = ds.batch(range(40))
+    obs = batch["traj"][:, :5].double().numpy()
+    moving = np.linalg.norm(windows.obs[:, -1] - windows.obs[:, 0], axis=-1) >= 0.5
+    assert moving.all()
+    np.testing.assert_allclose(obs[:, 0, 0], 16.0, atol=1e-4)  # first and last point on the centre column
+    assert (obs[:, 0, 1] > obs[:, -1, 1]).all()
+    back = to_meters(batch["traj"].double().numpy(), windows.obs[:, -1], ALIGNED, batch["aug"].numpy(),
+                     batch["rotation"].numpy())  # fmt: skip
+    np.testing.assert_allclose(back, windows.trajectories, atol=1e-4)
+    plain = WindowDataset(windows, block_maps(), SPEC).batch([0, 1])
+    np.testing.assert_array_equal(plain["rotation"].numpy(), np.broadcast_to(np.eye(2), (2, 2, 2)))

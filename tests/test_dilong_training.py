@@ -260,3 +260,29 @@ def test_calibration_picks_the_best_validation_temperature_into_a_copy(
     assert "<- chosen" in capsys.readouterr().out
     assert main([*argv, "--out", str(run / "best.pt")]) == 2
     assert "is the checkpoint itself" in capsys.readouterr().err
+
+
+def test_a_heading_aligned_model_trains_and_its_forecasts_turn_with_the_track(
+    tmp_path: Path, data_root: Path, cache_dir: Path
+) -> None:
+    """Turned crops: a track and the same track turned about its last point (no map, so the
+    crops are the same) get the same samples, turned; older checkpoints read as world-aligned."""
+    from predictors.dilong.serving import DiLongPredictor
+    from predictors.protocol import PredictionRequest
+
+    cfg = _config(tmp_path / "ha", data_root, epochs=1)
+    cfg.crop = {**cfg.crop, "heading_aligned": True}
+    out = train_dilong(cfg, progress=False)
+    assert load_checkpoint(out / "best.pt")["crop"]["heading_aligned"] is True
+    pred = DiLongPredictor(out / "best.pt")
+    rng = np.random.default_rng(0)
+    history = np.cumsum(rng.normal(0.8, 0.5, (4, 5, 2)), axis=1) + rng.uniform(0, 20, (4, 1, 2))
+    last = history[:, -1:]
+    theta = 0.7
+    turn = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    turned = (history - last) @ turn.T + last
+    a = pred.predict(PredictionRequest(history), 6, np.random.default_rng(5)).samples
+    b = pred.predict(PredictionRequest(turned), 6, np.random.default_rng(5)).samples
+    # to float32 rounding of the turned inputs (cells are float32 in the model): within 1 cm
+    np.testing.assert_allclose(b, (a - last[:, None]) @ turn.T + last[:, None], atol=0.01)
+    assert not np.allclose(a, b, atol=0.5)

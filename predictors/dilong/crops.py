@@ -10,6 +10,15 @@ Cell frame: float coordinates, x = column, y = row, origin at the crop's top-lef
 so cell (r, c) spans [c, c + 1) x [r, r + 1) and the crop centre is (G/2, G/2). One cell is
 ``meters_per_cell`` metres; before augmentation the axes are the world's (x right, y down).
 
+Heading-aligned crops (``CropSpec.heading_aligned``): the crop is turned so that the agent's
+observed heading (its displacement over the observation, when at least
+`HEADING_MIN_DISPLACEMENT_M`) points up the crop (-y, row 0's side), as map-based forecasters of
+single agents do (Trajectron++, MultiPath): the U-Net then need not read the direction of travel
+from the three or four cells an observation spans at 2 m a cell, and "ahead" is one place in
+every crop. An agent that barely moved keeps the world's axes. The turn acts on coordinates
+before any augmentation, and the augmentations of such crops are only the identity and the
+mirror (a quarter turn would undo the alignment).
+
 Augmentation: the 8 dihedral transforms of Y-Net (rotations by 0/90/180/270 degrees, each with or
 without a horizontal flip), coded ``a = k + 4 * flip``: turn the crop ``k`` quarter turns as
 ``np.rot90`` does (counter-clockwise as displayed, row 0 on top), then mirror its columns if
@@ -48,6 +57,9 @@ from predictors.data.windows import Windows
 
 UNLABELED = 0
 N_AUGMENTATIONS = 8
+#: An observed displacement shorter than this (metres) gives no heading: the crop keeps the
+#: world's axes (an agent standing still has no direction to align with; its jitter would pick one).
+HEADING_MIN_DISPLACEMENT_M = 0.5
 
 #: A loaded map: (H, W) uint8 labels and metres per pixel; None where the scene has no map.
 MapSource = tuple[np.ndarray, float] | None
@@ -61,6 +73,7 @@ class CropSpec:
     meters_per_cell: float = 1.0  # 64 x 1 m = +-32 m around the agent: a 30 s walk at ~1.1 m/s
     n_classes: int = len(SEMANTIC_CLASSES)
     subcell: int = 4  # strides of the precomputed mode map per cell: alignment within 1/(2 subcell)
+    heading_aligned: bool = False  # turn each crop so the observed heading points up (docstring)
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, int | np.integer) or self.grid < 32 or self.grid % 32:
@@ -71,6 +84,8 @@ class CropSpec:
             raise ValueError(f"CropSpec.n_classes must be in 1..255, got {self.n_classes!r}")
         if not isinstance(self.subcell, int | np.integer) or self.subcell < 1:
             raise ValueError(f"CropSpec.subcell must be a positive integer, got {self.subcell!r}")
+        if not isinstance(self.heading_aligned, bool | np.bool_):
+            raise ValueError(f"CropSpec.heading_aligned must be true or false, got {self.heading_aligned!r}")
 
     @property
     def extent_m(self) -> float:
@@ -130,9 +145,38 @@ class Augmentation:
         return np.stack([m[..., 0, 0] * x + m[..., 0, 1] * y, m[..., 1, 0] * x + m[..., 1, 1] * y], axis=-1)
 
     @staticmethod
-    def draw(rng: np.random.Generator, size: int | tuple[int, ...]) -> np.ndarray:
-        """Uniformly random transforms."""
+    def draw(rng: np.random.Generator, size: int | tuple[int, ...], mirror_only: bool = False) -> np.ndarray:
+        """Uniformly random transforms; ``mirror_only``: the identity or the mirror (turned crops)."""
+        if mirror_only:
+            return 4 * rng.integers(0, 2, size=size, dtype=np.int64)
         return rng.integers(0, N_AUGMENTATIONS, size=size, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------- heading frame
+def heading_rotations(obs_m: np.ndarray, spec: CropSpec) -> np.ndarray | None:
+    """(B, 2, 2) rotations taking world offsets to the crops' axes, from observed tracks (B, K_p, 2).
+
+    None when ``spec`` is not heading-aligned (the world's axes). A rotation sends the unit
+    displacement ``f`` (first to last observed point) to (0, -1), up the crop; it is the identity
+    where the displacement is shorter than `HEADING_MIN_DISPLACEMENT_M` or not finite.
+    """
+    if not spec.heading_aligned:
+        return None
+    obs = np.asarray(obs_m, np.float64)
+    d = obs[:, -1] - obs[:, 0]
+    norm = np.linalg.norm(d, axis=-1)
+    moving = np.isfinite(norm) & (norm >= HEADING_MIN_DISPLACEMENT_M)
+    f = np.where(moving[:, None], d / np.where(moving, norm, 1.0)[:, None], np.array([0.0, -1.0]))
+    fx, fy = f[:, 0], f[:, 1]
+    # rows: the crop's x axis (right of the heading) and its y axis (behind it); det = fx^2 + fy^2 = 1
+    return np.stack([np.stack([-fy, fx], -1), np.stack([-fx, -fy], -1)], axis=-2)
+
+
+def _rotate(uv: np.ndarray, rotation: np.ndarray, transpose: bool = False) -> np.ndarray:
+    # rotation (B, 2, 2) against vectors (B, ..., 2): one matrix per leading index
+    r = np.swapaxes(rotation, -1, -2) if transpose else rotation
+    r = r.reshape(r.shape[:-2] + (1,) * (uv.ndim - 1 - (r.ndim - 2)) + (2, 2))
+    return (r @ uv[..., None])[..., 0]
 
 
 # --------------------------------------------------------------------------- coordinates
@@ -149,28 +193,41 @@ def _lead_aligned_aug(aug: np.ndarray | int, ndim: int) -> np.ndarray:
 
 
 def to_cells(
-    xy_m: np.ndarray, centres_m: np.ndarray, spec: CropSpec, aug: np.ndarray | int | None = None
+    xy_m: np.ndarray,
+    centres_m: np.ndarray,
+    spec: CropSpec,
+    aug: np.ndarray | int | None = None,
+    rotation: np.ndarray | None = None,
 ) -> np.ndarray:
     """World metres (..., 2) -> float64 cell coordinates of the crops centred at ``centres_m``.
 
-    ``centres_m`` (..., 2) and ``aug`` align with the leading axes of ``xy_m`` (a (B, 2) centre
-    and a (B,) aug serve (B, K, 2) points); ``aug`` None is the identity.
+    ``centres_m`` (..., 2), ``aug`` and ``rotation`` (B, 2, 2; `heading_rotations`) align with the
+    leading axes of ``xy_m`` (a (B, 2) centre and a (B,) aug serve (B, K, 2) points); ``aug`` and
+    ``rotation`` None are the identity. The rotation acts first, then the augmentation.
     """
     xy = np.asarray(xy_m, np.float64)
     uv = (xy - _lead_aligned(np.asarray(centres_m, np.float64), xy.ndim)) / spec.meters_per_cell
+    if rotation is not None:
+        uv = _rotate(uv, np.asarray(rotation, np.float64))
     if aug is not None:
         uv = Augmentation.apply_vectors(uv, _lead_aligned_aug(aug, xy.ndim - 1))
     return uv + spec.centre_cell
 
 
 def to_meters(
-    cells: np.ndarray, centres_m: np.ndarray, spec: CropSpec, aug: np.ndarray | int | None = None
+    cells: np.ndarray,
+    centres_m: np.ndarray,
+    spec: CropSpec,
+    aug: np.ndarray | int | None = None,
+    rotation: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Cell coordinates (..., 2) -> float64 world metres; the exact inverse of `to_cells`."""
+    """Cell coordinates (..., 2) -> float64 world metres; the inverse of `to_cells`."""
     c = np.asarray(cells, np.float64)
     uv = c - spec.centre_cell
     if aug is not None:
         uv = Augmentation.apply_vectors(uv, Augmentation.INVERSE[_lead_aligned_aug(aug, c.ndim - 1)])
+    if rotation is not None:
+        uv = _rotate(uv, np.asarray(rotation, np.float64), transpose=True)
     return uv * spec.meters_per_cell + _lead_aligned(np.asarray(centres_m, np.float64), c.ndim)
 
 
@@ -391,8 +448,10 @@ def crop_labels(
     centres_m: np.ndarray,
     spec: CropSpec,
     aug: np.ndarray | None = None,
+    rotation: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(B, G, G) uint8 label crops centred at ``centres_m`` (B, 2) metres, transformed by ``aug``."""
+    """(B, G, G) uint8 label crops centred at ``centres_m`` (B, 2) metres, turned by ``rotation``
+    (B, 2, 2; `heading_rotations`, None: the world's axes), then transformed by ``aug``."""
     centres = np.asarray(centres_m, np.float64).reshape(-1, 2)
     b = centres.shape[0]
     if len(scene_ids) != b:
@@ -402,6 +461,10 @@ def crop_labels(
     augs = np.zeros(b, np.int64) if aug is None else Augmentation.validate(aug).reshape(-1)
     if augs.shape[0] != b:
         raise ValueError(f"{augs.shape[0]} augmentations for {b} centres")
+    if rotation is not None:
+        rotation = np.asarray(rotation, np.float64)
+        if rotation.shape != (b, 2, 2):
+            raise ValueError(f"rotations must be ({b}, 2, 2), got {rotation.shape}")
     g, s = int(spec.grid), int(spec.subcell)
     out = np.zeros((b, g, g), np.uint8)
     span = s * (g - 1)
@@ -410,16 +473,32 @@ def crop_labels(
         mm = maps.mode_map(scene_ids[i], spec)
         if mm is None:
             continue
-        h, w = mm.labels.shape
-        # Snap the crop's top-left corner to the nearest stride; beyond the padding the crop is all
-        # class 0 anyway, so clipping there changes nothing.
-        c0 = int(np.floor(centres[i, 0] / mm.stride_m + 0.5)) - half + mm.pad
-        r0 = int(np.floor(centres[i, 1] / mm.stride_m + 0.5)) - half + mm.pad
-        c0 = min(max(c0, 0), w - 1 - span)
-        r0 = min(max(r0, 0), h - 1 - span)
-        patch = mm.labels[r0 : r0 + span + 1 : s, c0 : c0 + span + 1 : s]
+        if rotation is not None and not np.array_equal(rotation[i], np.eye(2)):
+            patch = _turned_patch(mm, centres[i], rotation[i], spec)
+        else:
+            h, w = mm.labels.shape
+            # Snap the crop's top-left corner to the nearest stride; beyond the padding the crop is
+            # all class 0 anyway, so clipping there changes nothing.
+            c0 = int(np.floor(centres[i, 0] / mm.stride_m + 0.5)) - half + mm.pad
+            r0 = int(np.floor(centres[i, 1] / mm.stride_m + 0.5)) - half + mm.pad
+            c0 = min(max(c0, 0), w - 1 - span)
+            r0 = min(max(r0, 0), h - 1 - span)
+            patch = mm.labels[r0 : r0 + span + 1 : s, c0 : c0 + span + 1 : s]
         out[i] = Augmentation.apply_image(patch, augs[i]) if augs[i] else patch
     return out
+
+
+def _turned_patch(mm: ModeMap, centre: np.ndarray, rotation: np.ndarray, spec: CropSpec) -> np.ndarray:
+    """A (G, G) crop whose axes are ``rotation``'s: each cell takes the mode of the cell-sized,
+    world-aligned square nearest its centre (to half a stride, as the unturned crops)."""
+    g = int(spec.grid)
+    c = np.arange(g, dtype=np.float64) + 0.5 - g / 2
+    uv = np.stack(np.meshgrid(c, c, indexing="xy"), axis=-1)  # (G, G, 2): (x, y) of cell (row, col)
+    world = centre + spec.meters_per_cell * (uv @ rotation)  # R^T uv, row-vector form
+    corner = (world - spec.meters_per_cell / 2) / mm.stride_m  # the square's top-left, in strides
+    idx = np.floor(corner + 0.5).astype(np.int64) + mm.pad
+    h, w = mm.labels.shape
+    return mm.labels[np.clip(idx[..., 1], 0, h - 1), np.clip(idx[..., 0], 0, w - 1)]
 
 
 def onehot(labels: np.ndarray, n_classes: int) -> np.ndarray:
@@ -436,6 +515,7 @@ def crop_batch(
     centres_m: np.ndarray,
     spec: CropSpec,
     aug: np.ndarray | None = None,
+    rotation: np.ndarray | None = None,
 ) -> np.ndarray:
     """(B, C, G, G) float32 one-hot crops centred at ``centres_m`` (B, 2); outside the map: class 0."""
-    return onehot(crop_labels(maps, scene_ids, centres_m, spec, aug), spec.n_classes)
+    return onehot(crop_labels(maps, scene_ids, centres_m, spec, aug, rotation), spec.n_classes)

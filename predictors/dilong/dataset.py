@@ -26,7 +26,7 @@ import torch
 from torch.utils.data import Dataset
 
 from predictors.data.windows import Windows
-from predictors.dilong.crops import Augmentation, CropSpec, SceneMaps, crop_batch, to_cells
+from predictors.dilong.crops import Augmentation, CropSpec, SceneMaps, crop_batch, heading_rotations, to_cells
 
 
 class WindowDataset(Dataset):
@@ -34,8 +34,9 @@ class WindowDataset(Dataset):
 
     Per item: ``traj`` (K_p + K_f, 2) float32 cells, ``semantic`` (C, G, G) float32 one-hot,
     ``neighbours`` (M, K_p + K_f, 2) float32 cells, ``neighbour_mask`` (M, K_p + K_f) bool,
-    ``centre`` (2,) float64 world metres of the crop centre (for `to_meters`), ``index`` and
-    ``aug`` int64 scalars.
+    ``centre`` (2,) float64 world metres of the crop centre and ``rotation`` (2, 2) float64 its axes
+    (the identity unless the spec is heading-aligned; both for `to_meters`), ``index`` and ``aug``
+    int64 scalars.
     """
 
     def __init__(
@@ -72,7 +73,8 @@ class WindowDataset(Dataset):
     def _draw(self, epoch: int) -> np.ndarray:
         if not self.augment:
             return np.zeros(len(self), np.int64)
-        return Augmentation.draw(np.random.default_rng((self.seed, epoch)), len(self))
+        rng = np.random.default_rng((self.seed, epoch))
+        return Augmentation.draw(rng, len(self), mirror_only=self.spec.heading_aligned)
 
     def augmentations(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
         """The transforms this epoch gives ``indices`` (all 0 when not augmenting)."""
@@ -91,17 +93,21 @@ class WindowDataset(Dataset):
             raise ValueError(f"{augs.shape[0]} augmentations for {idx.shape[0]} indices")
         w, spec = self.windows, self.spec
         centres = w.obs[idx, -1]
-        traj = to_cells(self._traj[idx], centres, spec, augs)
+        rotation = heading_rotations(w.obs[idx], spec)
+        traj = to_cells(self._traj[idx], centres, spec, augs, rotation)
         mask = w.neighbour_mask[idx]
-        nb = to_cells(w.neighbours[idx], centres, spec, augs)
+        nb = to_cells(w.neighbours[idx], centres, spec, augs, rotation)
         nb[~mask] = 0.0
-        semantic = crop_batch(self.maps, [self._scene_of[i] for i in idx], centres, spec, augs)
+        semantic = crop_batch(self.maps, [self._scene_of[i] for i in idx], centres, spec, augs, rotation)
+        if rotation is None:
+            rotation = np.broadcast_to(np.eye(2), (len(idx), 2, 2))
         return {
             "traj": torch.from_numpy(traj.astype(np.float32)),
             "semantic": torch.from_numpy(semantic),
             "neighbours": torch.from_numpy(nb.astype(np.float32)),
             "neighbour_mask": torch.from_numpy(np.ascontiguousarray(mask, dtype=bool)),
             "centre": torch.from_numpy(np.ascontiguousarray(centres, dtype=np.float64)),
+            "rotation": torch.from_numpy(np.ascontiguousarray(rotation, dtype=np.float64)),
             "index": torch.from_numpy(idx.copy()),
             "aug": torch.from_numpy(augs.astype(np.int64, copy=True)),
         }

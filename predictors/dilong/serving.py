@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from predictors.dilong.crops import SceneMaps, crop_batch, to_cells, to_meters
+from predictors.dilong.crops import SceneMaps, crop_batch, heading_rotations, to_cells, to_meters
 from predictors.dilong.training import build_model, load_checkpoint
 from predictors.protocol import BasePredictor, Forecast, PredictionRequest, SceneContext
 
@@ -177,15 +177,18 @@ class DiLongPredictor(BasePredictor):
         for start in range(0, a, self.batch_size):
             sl = slice(start, start + self.batch_size)
             centres = history[sl, -1]
-            semantic = crop_batch(self._maps, [key] * len(centres), centres, self.spec)
+            rotation = heading_rotations(history[sl], self.spec)
+            semantic = crop_batch(self._maps, [key] * len(centres), centres, self.spec, rotation=rotation)
             valid_nb = np.where(nb_mask[sl][..., None], nb[sl], centres[:, None, None])
-            nb_cells = to_cells(valid_nb, centres, self.spec)
+            nb_cells = to_cells(valid_nb, centres, self.spec, rotation=rotation)
             batch = {
-                "obs": torch.as_tensor(to_cells(history[sl], centres, self.spec), dtype=torch.float32),
+                "obs": torch.as_tensor(
+                    to_cells(history[sl], centres, self.spec, rotation=rotation), dtype=torch.float32
+                ),
                 "semantic": torch.as_tensor(semantic),
                 "neighbours": torch.as_tensor(nb_cells, dtype=torch.float32),
                 "neighbour_mask": torch.as_tensor(nb_mask[sl]),
             }
             cells = self.net.predict(batch, num_samples, torch_gen).numpy().astype(np.float64)
-            out[sl] = to_meters(cells, centres, self.spec)
+            out[sl] = to_meters(cells, centres, self.spec, rotation=rotation)
         return out

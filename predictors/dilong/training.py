@@ -62,7 +62,10 @@ RESUMABLE_DIFFERENCES = ("out", "epochs", "threads", "device", "data_root")
 
 #: Fields added to a stored section after its checkpoints shipped, with the value that reproduces
 #: what those checkpoints did (filled in when absent; any other missing field is refused).
-ADDED_FIELDS: dict[str, dict[str, Any]] = {"model_config": {"goal_coords": False, "use_goal": True}}
+ADDED_FIELDS: dict[str, dict[str, Any]] = {
+    "model_config": {"goal_coords": False, "use_goal": True},
+    "crop": {"heading_aligned": False},
+}
 
 #: What a run writes into its folder (``--overwrite`` removes these, and only these).
 RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.json", "tensorboard")
@@ -628,8 +631,10 @@ def predict_windows(
         idx = indices[start : start + batch_size]
         batch = dataset.batch(idx, np.zeros(len(idx), np.int64))
         cells = net.predict(batch, samples, gen).cpu().numpy().astype(np.float64)
-        centres = dataset.windows.obs[idx, -1][:, None, None, :]
-        out.append(to_meters(cells, centres, dataset.spec, np.zeros(len(idx), np.int64)[:, None, None]))
+        centres = dataset.windows.obs[idx, -1]
+        out.append(
+            to_meters(cells, centres, dataset.spec, np.zeros(len(idx), np.int64), batch["rotation"].numpy())
+        )
     return np.concatenate(out) if out else np.zeros((0, samples, dataset.windows.pred_len, 2))
 
 
