@@ -95,6 +95,10 @@ CANDIDATES: dict[str, Candidate] = {
         },
         train={"lr_schedule": "cosine"},
     ),
+    "cpu-heading": Candidate(
+        "crops turned so the observed heading points up (augmentation: the mirror only)",
+        crop={"heading_aligned": True},
+    ),
     "cpu-cosine-64": Candidate(
         "+ 64 x 64 cells at 1 m (the same 64 m of map, twice as fine), heatmap sigma 4 cells (4 m)",
         model={"sigma": 4.0},

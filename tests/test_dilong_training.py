@@ -190,7 +190,8 @@ def test_trains_on_scene_windows_with_another_horizon(tmp_path: Path, cache_dir:
             {"pred_len": 60},
             "windows have 30 future steps: window pred_len may cut them to 1..30, got 60",
         ),
-        ("sdd", {"stride": 5}, "only a shorter pred_len"),
+        ("sdd", {"obs_len": 8}, "only a shorter pred_len"),
+        ("sdd", {"stride": 40}, "35 steps apart on a track: window stride may re-cut them every 1..35 steps"),
         ("synthetic", {"horizon": 60}, r"unknown window options \['horizon'\]"),
         ("eth", {}, "unknown training dataset 'eth'"),
     ],
@@ -286,3 +287,12 @@ def test_a_heading_aligned_model_trains_and_its_forecasts_turn_with_the_track(
     # to float32 rounding of the turned inputs (cells are float32 in the model): within 1 cm
     np.testing.assert_allclose(b, (a - last[:, None]) @ turn.T + last[:, None], atol=0.01)
     assert not np.allclose(a, b, atol=0.5)
+
+
+def test_sdd_training_windows_may_be_re_cut(data_root: Path, cache_dir: Path) -> None:
+    from predictors.data.root import DataRoot
+    from predictors.dilong.training import load_split
+
+    cfg = resolve_config(DiLongTrainConfig(window={"stride": 5}, data_root=str(data_root)))
+    root = DataRoot.resolve(data_root)
+    assert len(load_split(cfg, "train", root)) == 2756 and len(load_split(cfg, "val", root)) == 116

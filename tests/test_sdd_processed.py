@@ -43,12 +43,53 @@ def test_a_shorter_horizon_cuts_the_same_windows_future(data_root: Path, cache_d
     np.testing.assert_array_equal(cut.fut, full.fut[:, :10])
     np.testing.assert_array_equal(cut.obs, full.obs)
     np.testing.assert_array_equal(cut.neighbour_mask, full.neighbour_mask[:, :, :15])
-    with pytest.raises(ValueError, match=r"only a shorter pred_len, cut from their future, may differ"):
+    with pytest.raises(ValueError, match=r"only a shorter pred_len, cut from their future, and a training"):
         catalog.load_windows("sdd-processed", "long", "test", data_root,
                              config=WindowConfig.preset("long", pred_len=40))  # fmt: skip
     with pytest.raises(ValueError, match=r"fixed \(5 \+ 30 steps at 1 fps\)"):
         catalog.load_windows("sdd-processed", "long", "test", data_root,
+                             config=WindowConfig.preset("long", obs_len=8))  # fmt: skip
+    with pytest.raises(ValueError, match=r"test windows are never re-cut: a stride of 5 steps"):
+        catalog.load_windows("sdd-processed", "long", "test", data_root,
                              config=WindowConfig.preset("long", stride=5))  # fmt: skip
+
+
+def _keyed(w) -> dict:
+    return {
+        (w.scene_ids[w.scene_index[i]], int(w.agent_id[i]), int(w.start_frame[i])): i for i in range(len(w))
+    }
+
+
+def test_back_to_back_windows_are_stitched_and_cut_again(data_root: Path, cache_dir: Path) -> None:
+    files = catalog.load_windows("sdd-processed", "long", "train", data_root)
+    same = sdd_processed.recut_tracks(files, 35)  # cut where Y-Net cut: the files' windows again
+    a, b = _keyed(files), _keyed(same)
+    assert a.keys() == b.keys() and len(same) == 1064
+    order = [b[k] for k in a]
+    np.testing.assert_array_equal(same.trajectories[order], files.trajectories[list(a.values())])
+    np.testing.assert_array_equal(same.neighbour_mask[order].sum((1, 2)), files.neighbour_mask.sum((1, 2)))
+    recut = catalog.load_windows("sdd-processed", "long", "train", data_root,
+                                 config=WindowConfig.preset("long", stride=5))  # fmt: skip
+    assert len(recut) == 2756
+    assert set(a) <= set(_keyed(recut))  # every window of the files is one of the re-cut ones
+    # a re-cut window that straddles two of the files' windows follows the track through both
+    old, cut = files.trajectories, recut.trajectories  # (properties that concatenate obs and fut)
+    by_frame = {}
+    for (scene, agent, start), i in a.items():
+        for k in range(35):
+            by_frame[(scene, agent, start + 30 * k)] = old[i, k]
+    new = [(k, i) for k, i in _keyed(recut).items() if k not in a]
+    assert len(new) == 2756 - 1064
+    for (scene, agent, start), i in new[::50]:
+        expected = np.stack([by_frame[(scene, agent, start + 30 * k)] for k in range(35)])
+        np.testing.assert_array_equal(cut[i], expected)
+    val = catalog.load_windows("sdd-processed", "long", "val", data_root,
+                               config=WindowConfig.preset("long", stride=5))  # fmt: skip
+
+    def present(w) -> set[str]:
+        return {w.scene_ids[i] for i in np.unique(w.scene_index)}
+
+    assert len(val) == 116 and present(val) and not present(val) & present(recut)
 
 
 def test_trajnet_short_windows_in_metres(data_root: Path, cache_dir: Path) -> None:

@@ -221,7 +221,8 @@ def processed_windows(
     split by video (``split_spec``: its ``test`` list is ignored here, the files define test).
     The files fix the windows; ``config`` may only shorten ``pred_len``, which cuts each
     window's future (the same windows, a shorter horizon: e.g. Y-Net's 1,064 training windows
-    for every t_f <= 30 s).
+    for every t_f <= 30 s), and, for train and val, set a shorter ``stride``: each track's
+    back-to-back windows stitched and cut again that often (`sdd_processed.recut_tracks`).
     """
     if split not in SPLIT_NAMES:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLIT_NAMES}")
@@ -229,17 +230,23 @@ def processed_windows(
     preset = WindowConfig.preset(setting)
     config = config or preset
     cut = None
+    recut = config.stride if config.stride != preset.stride else None
     if config != preset:
         if (
-            dataclasses.replace(config, pred_len=preset.pred_len) != preset
+            dataclasses.replace(config, pred_len=preset.pred_len, stride=preset.stride) != preset
             or config.pred_len > preset.pred_len
         ):
             raise ValueError(
                 f"the processed SDD {setting}-term windows are fixed ({preset.obs_len} + {preset.pred_len} "
-                f"steps at {preset.fps:g} fps); only a shorter pred_len, cut from their future, may "
-                f"differ (got {config.to_dict()})"
+                f"steps at {preset.fps:g} fps); only a shorter pred_len, cut from their future, and a "
+                f"training stride may differ (got {config.to_dict()})"
             )
-        cut, config = config.pred_len, preset
+        if recut is not None and split == "test":
+            raise ValueError(
+                f"the processed SDD test windows are never re-cut: a stride of {recut} steps (not the "
+                f"files' {preset.stride}) is for the train and val splits only"
+            )
+        cut, config = (config.pred_len if config.pred_len != preset.pred_len else None), preset
     source = "test" if split == "test" else "train"
     files = sdd_processed.input_files(root, setting, source)
     cache = cache or ArrayCache()
@@ -250,6 +257,8 @@ def processed_windows(
 
     arrays, meta, _ = cache.get_or_build(f"sdd-processed-{setting}-{source}", key, build)
     windows = Windows.from_arrays(arrays, meta)
+    if recut is not None:  # stitched and cut again (sdd_processed.recut_tracks), before any future cut
+        windows = sdd_processed.recut_tracks(windows, recut)
     if cut is not None:
         windows = windows.truncated(cut)
     if split == "test":

@@ -10,6 +10,13 @@
   settings round-trip exactly.
 
 Each window's neighbours are the other windows of the same video recorded at the same frames.
+
+Re-cut training windows (`recut_tracks`, a ``stride`` below the windows' length in the training
+split's `WindowConfig`): Y-Net cut each track into back-to-back, non-overlapping windows (292 of
+the long-term training windows start the frame after another of the same track ends), so the
+pieces of one track are stitched back together and cut again every ``stride`` steps: the same
+tracks and frames, every start a window could have had (2,872 long-term training windows at a
+5 s stride, against 1,120). The test split's windows are never re-cut.
 """
 
 from __future__ import annotations
@@ -327,3 +334,79 @@ def read_split(root: Path, setting: str, split: str, config: WindowConfig | None
     if setting == "long":
         return read_longterm_csv(files[0], ratios, config)
     return read_trajnet_folder(files[0].parent, ratios, config)
+
+
+def recut_tracks(windows: Windows, stride: int) -> Windows:
+    """Stitch each video's windows of one track where they are back to back, then cut every ``stride``.
+
+    A window ``w`` steps long is cut wherever a stitched piece has ``w`` steps from a start that
+    is a multiple of ``stride`` steps into the piece; a piece of one window gives that window back.
+    Neighbours are gathered again from the stitched pieces (each person once per frame).
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be at least 1 step, got {stride}")
+    w = windows.obs_len + windows.pred_len
+    step = round(SDD_FPS / windows.fps)
+    m = windows.neighbours.shape[1]
+    parts = []
+    for s_index, scene_id in enumerate(windows.scene_ids):
+        sel = np.flatnonzero(windows.scene_index == s_index)
+        if sel.size == 0:
+            continue
+        traj = windows.trajectories[sel]
+        frames = windows.start_frame[sel][:, None] + step * np.arange(w)
+        pieces = _stitched_pieces(windows.agent_id[sel], frames, traj, windows.meters_per_pixel[sel])
+        index = FrameIndex([Track(a, "Pedestrian", f, p) for a, f, p, _ in pieces])
+        owner = np.array([a for a, _, _, _ in pieces], np.int64)
+        cut_f, cut_p, cut_a, cut_s = [], [], [], []
+        for agent, f, p, scale in pieces:
+            for start in range(0, len(f) - w + 1, stride):
+                cut_f.append(f[start : start + w])
+                cut_p.append(p[start : start + w])
+                cut_a.append(agent)
+                cut_s.append(scale)
+        f, p = np.stack(cut_f), np.stack(cut_p)
+        agents = np.asarray(cut_a, np.int64)
+        nb, nm = gather_neighbours(index, owner, f, p, agents, m)
+        parts.append(
+            Windows(
+                obs=p[:, : windows.obs_len].copy(),
+                fut=p[:, windows.obs_len :].copy(),
+                scene_index=np.zeros(len(agents), np.int64),
+                scene_ids=[scene_id],
+                meters_per_pixel=np.asarray(cut_s, np.float64),
+                agent_id=agents,
+                start_frame=f[:, 0].copy(),
+                fps=windows.fps,
+                neighbours=nb,
+                neighbour_mask=nm,
+                meta={**windows.meta, "recut_stride": int(stride)},
+            )
+        )
+    return concatenate(parts)
+
+
+def _stitched_pieces(
+    agents: np.ndarray, frames: np.ndarray, traj: np.ndarray, scales: np.ndarray
+) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
+    """(agent, frames, positions, metres per pixel) of each run of one agent's back-to-back windows."""
+    pieces = []
+    step = int(frames[0, 1] - frames[0, 0]) if frames.shape[1] > 1 else 1
+    for agent in np.unique(agents):
+        rows = np.flatnonzero(agents == agent)
+        rows = rows[np.argsort(frames[rows, 0], kind="stable")]
+        run = [rows[0]]
+        for r in rows[1:]:
+            if frames[r, 0] == frames[run[-1], -1] + step:
+                run.append(r)
+                continue
+            pieces.append(_piece(int(agent), run, frames, traj, scales))
+            run = [r]
+        pieces.append(_piece(int(agent), run, frames, traj, scales))
+    return pieces
+
+
+def _piece(
+    agent: int, run: list[int], frames: np.ndarray, traj: np.ndarray, scales: np.ndarray
+) -> tuple[int, np.ndarray, np.ndarray, float]:
+    return agent, np.concatenate(frames[run]), np.concatenate(traj[run]), float(scales[run[0]])

@@ -158,18 +158,23 @@ def resolve_config(config: DiLongTrainConfig, overrides: dict[str, Any] | None =
         raise ValueError(
             f"unknown training dataset {config.dataset!r}; expected one of {sorted(TRAIN_DATASETS)}"
         )
-    if config.window and config.dataset == "sdd" and set(config.window) != {"pred_len"}:
+    if config.window and config.dataset == "sdd" and not set(config.window) <= {"pred_len", "stride"}:
         raise ValueError(
             "the processed SDD files fix the windows: with dataset sdd only a shorter pred_len (their "
-            f"future cut) may be set; other window overrides need sdd-raw, ind or synthetic (got "
-            f"window={config.window})"
+            "future cut) and a shorter training stride (tracks re-cut) may be set; other window "
+            f"overrides need sdd-raw, ind or synthetic (got window={config.window})"
         )
     window = window_config(config)  # unknown window fields fail here, before any data is read
-    fixed = WindowConfig.preset(config.setting).pred_len
-    if config.dataset == "sdd" and window.pred_len > fixed:
+    fixed = WindowConfig.preset(config.setting)
+    if config.dataset == "sdd" and window.pred_len > fixed.pred_len:
         raise ValueError(
-            f"the processed SDD {config.setting}-term windows have {fixed} future steps: window pred_len "
-            f"may cut them to 1..{fixed}, got {window.pred_len}"
+            f"the processed SDD {config.setting}-term windows have {fixed.pred_len} future steps: window "
+            f"pred_len may cut them to 1..{fixed.pred_len}, got {window.pred_len}"
+        )
+    if config.dataset == "sdd" and window.stride > fixed.stride:
+        raise ValueError(
+            f"the processed SDD {config.setting}-term windows are {fixed.stride} steps apart on a track: "
+            f"window stride may re-cut them every 1..{fixed.stride} steps, got {window.stride}"
         )
     preset = PRESETS[config.preset]
     explicit = overrides or {}
