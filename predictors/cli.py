@@ -95,7 +95,7 @@ def cmd_predict_eval(args: argparse.Namespace) -> int:
 def cmd_predict_train(args: argparse.Namespace) -> int:
     from predictors.dilong.training import DiLongTrainConfig, resolve_config, train_dilong
 
-    explicit = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr", "lr_schedule")
+    explicit = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr", "lr_schedule", "ema_decay")
                 if getattr(args, k) is not None}  # fmt: skip
     config = DiLongTrainConfig(
         preset=args.config,
@@ -248,6 +248,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--lr-schedule", choices=("constant", "cosine"), default=None,
         help="constant, or cosine decay to 1%% of --lr by the last epoch (default: the preset's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--ema-decay", type=float, default=None,
+        help="validate and keep an exponential moving average of the weights, e.g. 0.999 (default: none)",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

@@ -296,3 +296,37 @@ def test_sdd_training_windows_may_be_re_cut(data_root: Path, cache_dir: Path) ->
     cfg = resolve_config(DiLongTrainConfig(window={"stride": 5}, data_root=str(data_root)))
     root = DataRoot.resolve(data_root)
     assert len(load_split(cfg, "train", root)) == 2756 and len(load_split(cfg, "val", root)) == 116
+
+
+def test_best_serves_the_weight_average_and_an_averaging_run_resumes_exactly(
+    tmp_path: Path, data_root: Path, cache_dir: Path
+) -> None:
+    from predictors.dilong.training import build_model
+
+    def ema_config(out: Path, epochs: int, decay: float = 0.9) -> DiLongTrainConfig:
+        cfg = _config(out, data_root, epochs)
+        cfg.ema_decay = decay
+        return cfg
+
+    straight = train_dilong(ema_config(tmp_path / "a", 2), progress=False)
+    last = load_checkpoint(straight / "last.pt")
+    assert last["ema"].keys() == last["model"].keys()
+    moved = [k for k in last["model"] if not torch.equal(last["model"][k], last["ema"][k])]
+    assert moved  # the average trails the trained weights
+    # killed after epoch 1 (whose best.pt, the first epoch's, is the average then), then resumed:
+    # the same weights and the same average as straight through
+    one = train_dilong(ema_config(tmp_path / "b", 1), progress=False)
+    best, after_one = load_checkpoint(one / "best.pt"), load_checkpoint(one / "last.pt")
+    assert "ema" not in best and best["epoch"] == after_one["epoch"] == 0
+    for k in after_one["ema"]:
+        torch.testing.assert_close(best["model"][k], after_one["ema"][k], rtol=0, atol=0)
+    build_model(best)  # best.pt loads as a plain model
+    resumed = train_dilong(ema_config(tmp_path / "b", 2), resume=True, progress=False)
+    resumed = load_checkpoint(resumed / "last.pt")
+    for part in ("model", "ema"):
+        for k in last[part]:
+            torch.testing.assert_close(resumed[part][k], last[part][k], rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"ema_decay 0\.9 \(asked 0\.5\)"):
+        train_dilong(ema_config(tmp_path / "b", 3, decay=0.5), resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"ema_decay must be a number in \[0, 1\), got 1\.0"):
+        resolve_config(DiLongTrainConfig(ema_decay=1.0))

@@ -23,6 +23,7 @@ file is a `ChecksumError` on load, never a loaded model. `rewrite_checkpoint` co
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import hashlib
@@ -88,6 +89,11 @@ class DiLongTrainConfig:
     # instead of swinging (at a constant 5e-4 the validation FDE swung 100-300 px between epochs)
     lr_schedule: str = "constant"
     lr_final_ratio: float = 0.01
+    # an exponential moving average of the weights after each step (0: none), which validation,
+    # best.pt and so serving use: at a constant rate the weights swing (validation FDE 100-300 px
+    # from one epoch to the next) and their average sits in the middle of the swing (Polyak
+    # averaging, as timm's ModelEmaV2 and diffusion models' EMA); 0.999 averages ~1,000 steps
+    ema_decay: float = 0.0
     weight_decay: float = 0.0
     seed: int = 0
     augment: bool = True  # Y-Net's x8 rotations/flips
@@ -224,6 +230,8 @@ def check_config(config: DiLongTrainConfig) -> None:
         raise ValueError(
             f"lr_schedule (--lr-schedule) must be one of {list(LR_SCHEDULES)}, got {config.lr_schedule!r}"
         )
+    if not (isinstance(config.ema_decay, int | float) and 0 <= config.ema_decay < 1):
+        raise ValueError(f"ema_decay must be a number in [0, 1), got {config.ema_decay!r}")
     ratio = config.lr_final_ratio
     if not isinstance(ratio, (int, float)) or not math.isfinite(ratio) or not 0 <= ratio <= 1:
         raise ValueError(f"lr_final_ratio must be a number in [0, 1], got {ratio!r}")
@@ -326,7 +334,10 @@ def _optimizer_digest(state: dict[str, Any]) -> str:
 
 
 def _checksums(payload: dict[str, Any]) -> dict[str, str]:
-    return {"model": digest_arrays(payload["model"]), "optimizer": _optimizer_digest(payload["optimizer"])}
+    sums = {"model": digest_arrays(payload["model"]), "optimizer": _optimizer_digest(payload["optimizer"])}
+    if "ema" in payload:  # a run's averaged weights (ema_decay), in last.pt only
+        sums["ema"] = digest_arrays(payload["ema"])
+    return sums
 
 
 def _sign_zip(data: bytes) -> bytes:
@@ -741,6 +752,8 @@ def train_dilong(
     optim = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start_epoch, best_fde = 0, math.inf
     history: list[dict[str, Any]] = []
+    # the averaged weights (a copy of the net, never trained itself) when ema_decay is set
+    ema = copy.deepcopy(net).requires_grad_(False) if config.ema_decay else None
     if previous is not None:
         for key in ("model_config", "crop", "train_windows", "val_windows", "val_scenes", "fps"):
             before = _with_added(key, previous[key]) if key in ADDED_FIELDS else previous[key]
@@ -751,6 +764,8 @@ def train_dilong(
                 )
         net.load_state_dict(previous["model"])
         optim.load_state_dict(previous["optimizer"])
+        if ema is not None:
+            ema.load_state_dict(previous["ema"])
         start_epoch, best_fde = previous["epoch"] + 1, previous["best_val_fde_m"]
         history = [dict(row) for row in previous["history"]]
     model: torch.nn.Module = _Loss(net)
@@ -794,6 +809,11 @@ def train_dilong(
             optim.zero_grad(set_to_none=True)
             total.backward()
             optim.step()
+            if ema is not None:
+                with torch.no_grad():  # ema <- decay ema + (1 - decay) weights
+                    torch._foreach_lerp_(
+                        list(ema.parameters()), list(net.parameters()), 1.0 - config.ema_decay
+                    )
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + (float(v.detach()) if torch.is_tensor(v) else float(v))
             loss_value = float(total.detach())
@@ -805,7 +825,8 @@ def train_dilong(
         row = {"epoch": epoch + 1, "seconds": round(seconds, 3),
                "windows_per_s": round(sum(len(b) for b in batches) / max(seconds, 1e-9), 2)}  # fmt: skip
         row.update({k: v / max(len(batches), 1) for k, v in sums.items()})
-        row.update(validate(net, val_ds, val_idx, config.val_samples, config.seed))
+        served = net if ema is None else ema  # what validation scores is what best.pt holds
+        row.update(validate(served, val_ds, val_idx, config.val_samples, config.seed))
         improved = row["val_fde_m"] < best_fde
         best_fde = min(best_fde, row["val_fde_m"])
         row["best_val_fde_m"] = best_fde
@@ -816,6 +837,7 @@ def train_dilong(
             "epoch": epoch,
             "model": net.state_dict(),
             "optimizer": optim.state_dict(),
+            **({"ema": ema.state_dict()} if ema is not None else {}),
             "best_val_fde_m": best_fde,
             "metrics": row,
             "history": history,
@@ -823,8 +845,9 @@ def train_dilong(
         }
         # the commit: best.pt first (a kill after it redoes this epoch and writes it again), then
         # last.pt, then the CSV from last.pt's rows
-        if improved:
-            save_checkpoint(out / "best.pt", {**payload, "optimizer": {}})
+        if improved:  # best.pt serves the weights validation scored (the average, with ema_decay)
+            best = {k: v for k, v in payload.items() if k != "ema"}
+            save_checkpoint(out / "best.pt", {**best, "model": served.state_dict(), "optimizer": {}})
         save_checkpoint(last, payload)
         _write_csv(metrics_path, history)
         if writer_tb is not None:
