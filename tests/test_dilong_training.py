@@ -330,3 +330,14 @@ def test_best_serves_the_weight_average_and_an_averaging_run_resumes_exactly(
         train_dilong(ema_config(tmp_path / "b", 3, decay=0.5), resume=True, progress=False)
     with pytest.raises(ValueError, match=r"ema_decay must be a number in \[0, 1\), got 1\.0"):
         resolve_config(DiLongTrainConfig(ema_decay=1.0))
+
+
+def test_the_weight_average_warms_up_from_the_first_steps() -> None:
+    from predictors.dilong.training import ema_decay
+
+    assert ema_decay(0.999, 0) == pytest.approx(0.1) and ema_decay(0.999, 90) == pytest.approx(0.91)
+    assert ema_decay(0.999, 10**6) == 0.999
+    steps = [ema_decay(0.999, t) for t in range(20_000)]
+    assert steps == sorted(steps)
+    # the share of the initial weights left after 700 steps: negligible, not 0.999 ** 700 ~ 0.5
+    assert float(np.prod(steps[:700])) < 1e-3 < 0.999**700

@@ -693,6 +693,16 @@ def learning_rate(config: DiLongTrainConfig, step: int, total_steps: int) -> flo
     return final + 0.5 * (config.lr - final) * (1.0 + math.cos(math.pi * step / (total_steps - 1)))
 
 
+def ema_decay(decay: float, step: int) -> float:
+    """The averaging's decay after optimiser step ``step`` (0-based): ``decay``, warmed up.
+
+    ``min(decay, (1 + step) / (10 + step))`` as TensorFlow's ExponentialMovingAverage with
+    ``num_updates``: a plain average of 0.999 would still hold half of the random initial weights
+    after 700 steps, and an average of weights that far apart is no model at all.
+    """
+    return min(decay, (1.0 + step) / (10.0 + step))
+
+
 def _epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 1]).permutation(n)
 
@@ -810,10 +820,9 @@ def train_dilong(
             total.backward()
             optim.step()
             if ema is not None:
+                decay = ema_decay(config.ema_decay, epoch * steps_per_epoch + i)
                 with torch.no_grad():  # ema <- decay ema + (1 - decay) weights
-                    torch._foreach_lerp_(
-                        list(ema.parameters()), list(net.parameters()), 1.0 - config.ema_decay
-                    )
+                    torch._foreach_lerp_(list(ema.parameters()), list(net.parameters()), 1.0 - decay)
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + (float(v.detach()) if torch.is_tensor(v) else float(v))
             loss_value = float(total.detach())
