@@ -49,6 +49,9 @@ def test_a_shorter_horizon_cuts_the_same_windows_future(data_root: Path, cache_d
     with pytest.raises(ValueError, match=r"fixed \(5 \+ 30 steps at 1 fps\)"):
         catalog.load_windows("sdd-processed", "long", "test", data_root,
                              config=WindowConfig.preset("long", obs_len=8))  # fmt: skip
+    with pytest.raises(ValueError, match=r"only the long-term windows may be re-cut"):
+        catalog.load_windows("sdd-processed", "short", "train", data_root,
+                             config=WindowConfig.preset("short", stride=2))  # fmt: skip
     with pytest.raises(ValueError, match=r"test windows are never re-cut: a stride of 5 steps"):
         catalog.load_windows("sdd-processed", "long", "test", data_root,
                              config=WindowConfig.preset("long", stride=5))  # fmt: skip

@@ -241,6 +241,12 @@ def processed_windows(
                 f"steps at {preset.fps:g} fps); only a shorter pred_len, cut from their future, and a "
                 f"training stride may differ (got {config.to_dict()})"
             )
+        if recut is not None and setting != "long":
+            raise ValueError(
+                f"only the long-term windows may be re-cut (Y-Net's are back to back on a track); the "
+                f"TrajNet {setting}-term files overlap and number one person's windows apart, so their "
+                f"stride stays {preset.stride} (got {recut})"
+            )
         if recut is not None and split == "test":
             raise ValueError(
                 f"the processed SDD test windows are never re-cut: a stride of {recut} steps (not the "
