@@ -236,6 +236,34 @@ def _seed_folders(name: str, training_seeds: int) -> list[tuple[int, str]]:
     return [(seed, seeded(name, seed, "-")) for seed in range(training_seeds)]
 
 
+def earlier_records(path: Path, names: list[str]) -> list[dict[str, Any]]:
+    """The candidate rows of an earlier ``tradeoff.json`` not rerun now (``names``), marked ``earlier``.
+
+    Their latency ratio stays the one measured against the shipped checkpoint of their own run,
+    which is the only same-run ratio they have.
+    """
+    import json
+
+    from predictors.integrity import verify_json
+
+    if not path.is_file():
+        return []
+    try:
+        payload = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--keep-earlier: {path} is not valid JSON ({exc})") from None
+    if payload.get("benchmark") != NAME:
+        raise ValueError(
+            f"--keep-earlier: {path} is not a {NAME} result (benchmark {payload.get('benchmark')!r})"
+        )
+    kept = []
+    for record in payload.get("records", []):
+        if record.get("candidate") in names or record.get("candidate") in ("shipped", "shipped before"):
+            continue
+        kept.append({**record, "earlier": record.get("earlier") or {"machine": payload.get("machine")}})
+    return kept
+
+
 def markdown(payload: dict[str, Any]) -> str:
     """The trade-off table: accuracy, training, latency and convergence per candidate."""
     unit = payload["records"][0].get("unit", "px")
@@ -260,12 +288,18 @@ def markdown(payload: dict[str, Any]) -> str:
         conv = convergence_cell(r)
         temperature = temperatures_cell(r)
         trained_seeds = str(r.get("training_seeds", 1)) if "epochs" in r else "-"
-        rows.append([r["candidate"], r["change"], trained_seeds, temperature, pm(r, "ade"), pm(r, "fde"),
-                     pm(r, "kde_nll"), pm(r, "miss_rate"), f"{lat['median_ms']:.1f} ({lat['min_ms']:.1f}) ms",
-                     f"{lat['ratio_to_shipped']:.2f}x", conv])  # fmt: skip
+        mark = "*" if r.get("earlier") else ""
+        rows.append([r["candidate"] + mark, r["change"], trained_seeds, temperature, pm(r, "ade"),
+                     pm(r, "fde"), pm(r, "kde_nll"), pm(r, "miss_rate"),
+                     f"{lat['median_ms']:.1f} ({lat['min_ms']:.1f}) ms", f"{lat['ratio_to_shipped']:.2f}x",
+                     conv])  # fmt: skip
     cols = ["candidate", "what changes", "seeds", "T", "ADE", "FDE", "KDE-NLL", "miss rate", "latency",
             "vs shipped", "epochs (best), training wall, last-quarter val gain"]  # fmt: skip
-    return head + format_table(cols, rows, markdown=True) + "\n"
+    foot = ""
+    if any(r.get("earlier") for r in payload["records"]):
+        foot = ("\n\\* From an earlier run of this benchmark (its runs are not rerun here): its latency "
+                "ratio is to the shipped checkpoint timed in that run.\n")  # fmt: skip
+    return head + format_table(cols, rows, markdown=True) + "\n" + foot
 
 
 def plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -312,6 +346,11 @@ def main(argv: list[str] | None = None) -> int:
         "--runs", type=Path, default=None, help="run folders (default: OUT/runs/tradeoff-sdd)"
     )
     parser.add_argument("--quick", action="store_true", help="tiny models on the embedded plaza (CI)")
+    parser.add_argument(
+        "--keep-earlier", action="store_true",
+        help="keep the rows of OUT/tradeoff.json for candidates not named here (their runs may be gone); "
+        "each keeps the latency ratio measured in its own run",
+    )  # fmt: skip
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     check_budget_args(parser, args)
@@ -339,6 +378,13 @@ def main(argv: list[str] | None = None) -> int:
     records, failed = run(names, budget, dataset, data_root, runs, args.repeats,
                           args.latency_threads, progress=not args.quiet, runner=runner,
                           training_seeds=seeds)  # fmt: skip
+    earlier = earlier_records(args.out / f"{NAME}.json", names) if args.keep_earlier else []
+    if earlier:
+        # after the shipped rows, before this run's candidates: the table's order of rows before
+        after = 1 + max((i for i, r in enumerate(records) if r["candidate"] in ("shipped", "shipped before")),
+                        default=-1)  # fmt: skip
+        records[after:after] = earlier
+        seeds = {**{r["candidate"]: r.get("training_seeds", 1) for r in earlier}, **seeds}
     data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"
     differs = (f"the paper trains 500 epochs at 256 x 256 on a GPU; here {budget.epochs} epochs of the cpu "
                "preset's variants on 2 CPU cores, "

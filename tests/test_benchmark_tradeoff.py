@@ -61,6 +61,19 @@ def test_quick_run_scores_times_and_draws_every_candidate(tmp_path: Path, cache_
     assert tradeoff.main(argv) == 0
     records = {r["candidate"]: r for r in json.loads((out / "tradeoff.json").read_text())["records"]}
     assert records["cpu-goal"]["calibration"]["split"] == "val" and "per_seed" not in records["cpu-goal"]
+    # --keep-earlier: a run of one candidate keeps the other's row from the file, marked
+    assert tradeoff.main([*argv[:4], "--candidates", "cpu", "--repeats", "2", "--keep-earlier"]) == 0
+    payload = json.loads((out / "tradeoff.json").read_text())
+    records = {r["candidate"]: r for r in payload["records"]}
+    assert list(records) == ["shipped", "cpu-goal", "cpu"]
+    assert records["cpu-goal"]["earlier"]["machine"] and "earlier" not in records["cpu"]
+    assert "cpu-goal 1 training seed" in payload["differs_from_paper"]
+    assert "| cpu-goal* " in (out / "tradeoff.md").read_text()
+    assert tradeoff.main([*argv[:4], "--candidates", "cpu", "--repeats", "2"]) == 0  # without: dropped
+    assert [r["candidate"] for r in json.loads((out / "tradeoff.json").read_text())["records"]] == [
+        "shipped",
+        "cpu",
+    ]
 
 
 @pytest.mark.parametrize(
