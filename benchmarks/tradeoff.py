@@ -66,13 +66,14 @@ LATENCY_AGENTS = 20
 
 @dataclass(frozen=True)
 class Candidate:
-    """A `cpu`-preset variant: what it changes, and its DiLongConfig, CropSpec and
-    DiLongTrainConfig overrides."""
+    """A `cpu`-preset variant: what it changes, and its DiLongConfig, CropSpec, DiLongTrainConfig
+    and WindowConfig overrides."""
 
     change: str
     model: dict[str, Any] = field(default_factory=dict)
     crop: dict[str, Any] = field(default_factory=dict)
     train: dict[str, Any] = field(default_factory=dict)
+    window: dict[str, Any] = field(default_factory=dict)
 
 
 CANDIDATES: dict[str, Candidate] = {
@@ -98,6 +99,15 @@ CANDIDATES: dict[str, Candidate] = {
     "cpu-heading": Candidate(
         "crops turned so the observed heading points up (augmentation: the mirror only)",
         crop={"heading_aligned": True},
+    ),
+    "cpu-recut5": Candidate(
+        "training windows re-cut every 5 s from the stitched tracks (2,756 instead of 1,064), 60 epochs",
+        train={"epochs": 60},
+        window={"stride": 5},
+    ),
+    "cpu-ema": Candidate(
+        "weights averaged after each step (EMA 0.999, warmed up): validation and best.pt use the average",
+        train={"ema_decay": 0.999},
     ),
     "cpu-cosine-64": Candidate(
         "+ 64 x 64 cells at 1 m (the same 64 m of map, twice as fine), heatmap sigma 4 cells (4 m)",
@@ -162,8 +172,8 @@ def run(
 
     train_set = "sdd" if dataset == "sdd" else "synthetic"
     jobs = [training_job(f"train:{folder}", runs / folder, train_set, budget, data_root,
-                         model=CANDIDATES[n].model, crop=CANDIDATES[n].crop, seed=seed,
-                         train=CANDIDATES[n].train or None)
+                         window=CANDIDATES[n].window or None, model=CANDIDATES[n].model,
+                         crop=CANDIDATES[n].crop, seed=seed, train=CANDIDATES[n].train or None)
             for n in names for seed, folder in _seed_folders(n, seeds_of(n))]  # fmt: skip
     grid = run_jobs(jobs, runs, runner, progress, "trade-off trainings")
     torch.set_num_threads(threads)
@@ -203,7 +213,7 @@ def run(
                     for seed, f in _seed_folders(n, seeds_of(n)) if f in folders]  # fmt: skip
         record = pool_training_seeds(per_seed)
         record.update({"candidate": n, "change": c.change, "model": c.model, "crop": c.crop, "train": c.train,
-                       "timed": folders[0]})  # fmt: skip
+                       "window": c.window, "timed": folders[0]})  # fmt: skip
         records.append(record)
     predictors = {r["candidate"]: predictors[r.get("timed", r["candidate"])] for r in records}
     source = "sdd-processed" if dataset == "sdd" else "synthetic"
@@ -314,7 +324,9 @@ def plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
     px = all(r.get("val_fde_px") for r in trained)
     for r in trained:
         ys = r["val_fde_px"] if px else r["val_fde_m"]
-        ax.plot(range(1, len(ys) + 1), ys, lw=1.2, label=f"{r['candidate']} (test FDE {r['fde']:.1f})")
+        # a candidate that re-cuts the windows validates on its own (re-cut) validation windows
+        own = ", on its re-cut validation windows" if (r.get("window") or {}).get("stride") else ""
+        ax.plot(range(1, len(ys) + 1), ys, lw=1.2, label=f"{r['candidate']} (test FDE {r['fde']:.1f}{own})")
     ax.set_xlabel("epoch")
     ax.set_ylabel(f"validation FDE, best of 20 ({'px' if px else 'm'})")
     ax.set_title(title, fontsize=10)
