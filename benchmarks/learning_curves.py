@@ -141,7 +141,7 @@ def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -
     # bikers, skaters and carts (SDD's other agents) make half of SDD's collisions: drawn dashed
     # beside the pedestrians, whom the plaza alone has
     panels = (("success", "success rate"),
-              ("collision_pedestrian", "collisions: pedestrians, other agents --"),
+              ("collision_pedestrian", "pedestrian collisions\n(dashed: other agents)"),
               ("collision_obstacle", "obstacle and wall collisions"))  # fmt: skip
     evaluated = any(c["eval_steps"] for curves in groups.values() for c in curves)
     n_panels = len(panels) + evaluated
