@@ -2,12 +2,14 @@
 
 Each benchmark module of the suite writes ``<name>.json`` (a payload with ``benchmark``,
 ``quick``, ``machine``, ``data`` and its own keys) and ``<name>.md`` (its ``markdown(payload)``)
-through `write_results`, so the README renderer can rebuild every table from the JSON alone.
+through `write_results`, so the README renderer can rebuild every table from the JSON alone;
+`read_results` reads one back.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import resource
@@ -16,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from predictors.atomic import atomic_path, atomic_write_json, atomic_write_text
-from predictors.integrity import sign_json
+from predictors.integrity import sign_json, verify_json
 
 
 def _cpu_model() -> str:
@@ -92,6 +94,21 @@ def write_results(out: Path, name: str, payload: dict[str, Any], markdown: str) 
     atomic_write_json(path, sign_json(payload))
     atomic_write_text(out / f"{name}.md", markdown)
     return path
+
+
+def read_results(path: Path, name: str) -> dict[str, Any]:
+    """A benchmark's JSON as `write_results` wrote it: valid, its checksum checked (results from
+    before they were signed are taken as they are) and saying ``benchmark: name``."""
+    try:
+        payload = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc}); rerun the benchmark") from None
+    payload = verify_json(payload, path, required=False)
+    if not isinstance(payload, dict) or payload.get("benchmark") != name:
+        raise ValueError(
+            f"{path} does not say benchmark {name!r}: not written by python -m benchmarks.{name}?"
+        )
+    return payload
 
 
 def publish(out: Path, name: str, payload: dict[str, Any], markdown: str) -> Path:

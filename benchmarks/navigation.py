@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -43,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.grid import Job, Resources, add_backend_arguments, fingerprint, run_grid, runner_from_args
-from benchmarks.machine import describe_machine, machine_info, save_figure, write_results
+from benchmarks.machine import describe_machine, machine_info, read_results, save_figure, write_results
 from predictors.atomic import atomic_write_json
 from predictors.data.root import DataRoot
 from predictors.tables import format_table
@@ -622,14 +621,10 @@ def plot_training_curves(rows: Sequence[Row], path: Path, train_steps: int) -> t
 
 
 def _rescore_file(path: Path, out: Path, seed: int) -> int:
-    from predictors.integrity import verify_json
-
     try:
-        payload = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        payload = read_results(path, NAME)
+    except OSError as exc:
         raise ValueError(f"{path} is not a readable results file ({exc})") from None
-    if not isinstance(payload, dict) or payload.get("benchmark") != NAME:
-        raise ValueError(f'{path} is not a navigation benchmark result (no "benchmark": "{NAME}")')
     payload = rescore(payload, seed)
     out.mkdir(parents=True, exist_ok=True)
     plot_rates(payload["records"], out / f"{NAME}_rates.png")

@@ -21,9 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from benchmarks.machine import describe_machine
+from benchmarks.machine import describe_machine, read_results
 from predictors.atomic import atomic_write_text
-from predictors.integrity import verify_json
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
@@ -44,19 +43,8 @@ def load_payloads(results: Path) -> dict[str, dict[str, Any]]:
     found = {}
     for name in SECTIONS:
         path = results / f"{name}.json"
-        if not path.is_file():
-            continue
-        try:
-            payload = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{path} is not valid JSON ({exc}); rerun the benchmark") from None
-        # results written before they were signed are read as they are; a signed one is checked
-        payload = verify_json(payload, path, required=False)
-        if not isinstance(payload, dict) or payload.get("benchmark") != name:
-            raise ValueError(
-                f"{path} does not say benchmark {name!r}: not written by python -m benchmarks.{name}?"
-            )
-        found[name] = payload
+        if path.is_file():
+            found[name] = read_results(path, name)
     return found
 
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from benchmarks.machine import add_io_arguments, machine_info, publish, save_figure
+from benchmarks.machine import add_io_arguments, machine_info, publish, read_results, save_figure
 from benchmarks.sweeps import (
     PLATEAU_GAIN,
     SDD_LONG_DATA,
@@ -62,6 +62,8 @@ from predictors.tables import format_table
 
 NAME = "tradeoff"
 LATENCY_AGENTS = 20
+#: The rows of the shipped checkpoint (the default, and its weights before calibration), not candidates.
+SHIPPED_ROWS = ("shipped", "shipped before")
 
 
 @dataclass(frozen=True)
@@ -197,7 +199,7 @@ def run(
     scores = {label: score_checkpoint(path, dataset, windows, budget, data_root, predictors[label])
               for label, path in checkpoints.items()}  # fmt: skip
     records = []
-    for label in ("shipped", "shipped before"):
+    for label in SHIPPED_ROWS:
         if label not in checkpoints:
             continue
         record = {"candidate": label, **scores[label], "calibration": calibrations.get(label)}
@@ -252,23 +254,12 @@ def earlier_records(path: Path, names: list[str]) -> list[dict[str, Any]]:
     Their latency ratio stays the one measured against the shipped checkpoint of their own run,
     which is the only same-run ratio they have.
     """
-    import json
-
-    from predictors.integrity import verify_json
-
     if not path.is_file():
         return []
-    try:
-        payload = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"--keep-earlier: {path} is not valid JSON ({exc})") from None
-    if payload.get("benchmark") != NAME:
-        raise ValueError(
-            f"--keep-earlier: {path} is not a {NAME} result (benchmark {payload.get('benchmark')!r})"
-        )
+    payload = read_results(path, NAME)
     kept = []
     for record in payload.get("records", []):
-        if record.get("candidate") in names or record.get("candidate") in ("shipped", "shipped before"):
+        if record.get("candidate") in names or record.get("candidate") in SHIPPED_ROWS:
             continue
         kept.append({**record, "earlier": record.get("earlier") or {"machine": payload.get("machine")}})
     return kept
@@ -393,8 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     earlier = earlier_records(args.out / f"{NAME}.json", names) if args.keep_earlier else []
     if earlier:
         # after the shipped rows, before this run's candidates: the table's order of rows before
-        after = 1 + max((i for i, r in enumerate(records) if r["candidate"] in ("shipped", "shipped before")),
-                        default=-1)  # fmt: skip
+        after = 1 + max((i for i, r in enumerate(records) if r["candidate"] in SHIPPED_ROWS), default=-1)
         records[after:after] = earlier
         seeds = {**{r["candidate"]: r.get("training_seeds", 1) for r in earlier}, **seeds}
     data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"

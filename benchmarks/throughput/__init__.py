@@ -33,20 +33,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.machine import machine_info, peak_rss_mb, write_results
+from benchmarks.machine import machine_info, peak_rss_mb, read_results, write_results
 from benchmarks.throughput.env import env_config, single_process, vec_env_stats
 from benchmarks.throughput.latency import latency_request, latency_windows, time_predict
 from benchmarks.throughput.report import markdown, plot, ratio_text, targets, verdict
 from benchmarks.throughput.training import train_throughput, training_data
 from predictors.data.root import DataRoot
-from predictors.integrity import verify_json
 
 __all__ = ["NAME", "PHASES", "TARGETS", "Budget", "Target", "main", "markdown", "plot", "targets"]
 
@@ -388,7 +386,7 @@ def _earlier_results(out: Path, phases: list[str], quick: bool) -> dict[str, Any
     path = out / f"{NAME}.json"
     if phases == list(PHASES) or not path.is_file():
         return None
-    earlier = verify_json(json.loads(path.read_text(encoding="utf-8")), path, required=False)
+    earlier = read_results(path, NAME)
     if bool(earlier.get("quick")) != quick:
         kind = "--quick" if earlier.get("quick") else "full"
         raise ValueError(
