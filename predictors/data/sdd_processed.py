@@ -302,23 +302,13 @@ def rows_to_windows(
             )
         agents = track[rows[:, 0]]
         tracks = [Track(int(a), "Pedestrian", fr, p) for a, fr, p in zip(agents, f, pos, strict=True)]
-        nb, nm = gather_neighbours(FrameIndex(tracks), agents, f, pos, agents, config.max_neighbours)
-        n = rows.shape[0]
         parts.append(
-            Windows(
-                obs=pos[:, : config.obs_len].copy(),
-                fut=pos[:, config.obs_len :].copy(),
-                scene_index=np.zeros(n, np.int64),
-                scene_ids=[f"sdd:{video_id_from_key(str(key))}"],
-                meters_per_pixel=scale[rows[:, 0]],
-                agent_id=agents,
-                start_frame=f[:, 0].copy(),
-                fps=config.fps,
-                neighbours=nb,
-                neighbour_mask=nm,
-                meta={"config": config.to_dict(), "source": str(path)},
+            _scene_windows(
+                f"sdd:{video_id_from_key(str(key))}", FrameIndex(tracks), agents, agents, f, pos,
+                scale[rows[:, 0]], config.fps, config.obs_len, config.max_neighbours,
+                {"config": config.to_dict(), "source": str(path)},
             )
-        )
+        )  # fmt: skip
     if not parts:
         raise DataFormatError(path, "no windows", expected="at least one window")
     return concatenate(parts)
@@ -349,13 +339,15 @@ def recut_tracks(windows: Windows, stride: int) -> Windows:
     step = round(SDD_FPS / windows.fps)
     m = windows.neighbours.shape[1]
     parts = []
+    trajectories = windows.trajectories  # (a property that concatenates obs and fut: once)
     for s_index, scene_id in enumerate(windows.scene_ids):
         sel = np.flatnonzero(windows.scene_index == s_index)
         if sel.size == 0:
             continue
-        traj = windows.trajectories[sel]
         frames = windows.start_frame[sel][:, None] + step * np.arange(w)
-        pieces = _stitched_pieces(windows.agent_id[sel], frames, traj, windows.meters_per_pixel[sel])
+        pieces = _stitched_pieces(
+            windows.agent_id[sel], frames, trajectories[sel], windows.meters_per_pixel[sel], step
+        )
         index = FrameIndex([Track(a, "Pedestrian", f, p) for a, f, p, _ in pieces])
         owner = np.array([a for a, _, _, _ in pieces], np.int64)
         cut_f, cut_p, cut_a, cut_s = [], [], [], []
@@ -365,33 +357,22 @@ def recut_tracks(windows: Windows, stride: int) -> Windows:
                 cut_p.append(p[start : start + w])
                 cut_a.append(agent)
                 cut_s.append(scale)
-        f, p = np.stack(cut_f), np.stack(cut_p)
-        agents = np.asarray(cut_a, np.int64)
-        nb, nm = gather_neighbours(index, owner, f, p, agents, m)
         parts.append(
-            Windows(
-                obs=p[:, : windows.obs_len].copy(),
-                fut=p[:, windows.obs_len :].copy(),
-                scene_index=np.zeros(len(agents), np.int64),
-                scene_ids=[scene_id],
-                meters_per_pixel=np.asarray(cut_s, np.float64),
-                agent_id=agents,
-                start_frame=f[:, 0].copy(),
-                fps=windows.fps,
-                neighbours=nb,
-                neighbour_mask=nm,
-                meta={**windows.meta, "recut_stride": int(stride)},
+            _scene_windows(
+                scene_id, index, owner, np.asarray(cut_a, np.int64), np.stack(cut_f), np.stack(cut_p),
+                np.asarray(cut_s, np.float64), windows.fps, windows.obs_len, m,
+                {**windows.meta, "recut_stride": int(stride)},
             )
-        )
+        )  # fmt: skip
     return concatenate(parts)
 
 
 def _stitched_pieces(
-    agents: np.ndarray, frames: np.ndarray, traj: np.ndarray, scales: np.ndarray
+    agents: np.ndarray, frames: np.ndarray, traj: np.ndarray, scales: np.ndarray, step: int
 ) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
-    """(agent, frames, positions, metres per pixel) of each run of one agent's back-to-back windows."""
+    """(agent, frames, positions, metres per pixel) of each run of one agent's back-to-back windows
+    (``step`` native frames between a window's steps)."""
     pieces = []
-    step = int(frames[0, 1] - frames[0, 0]) if frames.shape[1] > 1 else 1
     for agent in np.unique(agents):
         rows = np.flatnonzero(agents == agent)
         rows = rows[np.argsort(frames[rows, 0], kind="stable")]
@@ -410,3 +391,34 @@ def _piece(
     agent: int, run: list[int], frames: np.ndarray, traj: np.ndarray, scales: np.ndarray
 ) -> tuple[int, np.ndarray, np.ndarray, float]:
     return agent, np.concatenate(frames[run]), np.concatenate(traj[run]), float(scales[run[0]])
+
+
+def _scene_windows(
+    scene_id: str,
+    index: FrameIndex,
+    owner: np.ndarray,
+    agents: np.ndarray,
+    frames: np.ndarray,
+    pos: np.ndarray,
+    scales: np.ndarray,
+    fps: float,
+    obs_len: int,
+    max_neighbours: int,
+    meta: dict,
+) -> Windows:
+    """One video's windows (N, K) from their frames and positions, with neighbours from ``index``
+    (every row of the video, its tracks owned by the agents ``owner``)."""
+    nb, nm = gather_neighbours(index, owner, frames, pos, agents, max_neighbours)
+    return Windows(
+        obs=pos[:, :obs_len].copy(),
+        fut=pos[:, obs_len:].copy(),
+        scene_index=np.zeros(len(agents), np.int64),
+        scene_ids=[scene_id],
+        meters_per_pixel=scales,
+        agent_id=agents,
+        start_frame=frames[:, 0].copy(),
+        fps=fps,
+        neighbours=nb,
+        neighbour_mask=nm,
+        meta=meta,
+    )
