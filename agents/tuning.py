@@ -49,6 +49,9 @@ log = logging.getLogger(__name__)
 #: 1M-step run on a CPU can use (rollouts of 16 envs, batches that divide them).
 SPACE: dict[str, tuple[Any, ...]] = {
     "learning_rate": ("log", 1e-4, 1e-3),
+    # a linear decay to 0 at the trial's end removed most of the spread between seeds on the plaza
+    # (README Agents); searched beside the rate so a study can weigh the two together
+    "learning_rate_schedule": ("choice", ["constant", "linear"]),
     "n_steps": ("choice", [64, 128, 256]),
     "batch_size": ("choice", [128, 256, 512]),
     "n_epochs": ("choice", [3, 5, 10]),

@@ -165,6 +165,14 @@ def test_default_params_are_the_base_config_clipped_into_the_space(tmp_path: Pat
     }  # fmt: skip
     # the observed horizon comes from the env's defaults unless base sets it (then it is not searched)
     assert default_params(TuneConfig(out=str(tmp_path), space=["horizon_steps"])) == {"horizon_steps": 30}
+    # the schedule is searched as a choice and its default is TrainConfig's (or base's)
+    schedule = TuneConfig(out=str(tmp_path), space=["learning_rate_schedule"])
+    assert default_params(schedule) == {"learning_rate_schedule": "constant"}
+    linear = TuneConfig(out=str(tmp_path), base={"learning_rate_schedule": "linear"}, space=["gamma"])
+    trial = trial_config(linear, {"gamma": 0.98}, tmp_path / "t", ["synthetic:plaza-4"])
+    assert trial.learning_rate_schedule == "linear"
+    with pytest.raises(ValueError, match="both fixed in base and searched"):
+        TuneConfig(out=str(tmp_path), base={"learning_rate_schedule": "linear"})
 
 
 def test_a_trial_left_running_by_a_dead_process_is_queued_again(tmp_path: Path) -> None:
