@@ -128,6 +128,14 @@ def band(curves: Sequence[dict[str, Any]], measure: str, steps: str = "steps") -
     }
 
 
+def summary_text(b: dict[str, list[float]], i: int, n_runs: int) -> str:
+    """Bin ``i`` of a `band` as printed: the mean and, over several runs, their range (the runs'
+    lowest and highest, not a confidence interval); one run has no range to show."""
+    if n_runs == 1:
+        return f"{b['mean'][i]:.2f} (1 run)"
+    return f"{b['mean'][i]:.2f} (range {b['low'][i]:.2f}-{b['high'][i]:.2f} over {n_runs} runs)"
+
+
 def plot(groups: dict[str, list[dict[str, Any]]], path: Path, title: str = "") -> Path:
     """Success and pedestrian / obstacle collision rates of training episodes vs env steps, one line
     per label, and the held-apart success of the runs' evaluations where they have them."""
@@ -221,10 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     for label, curves in groups.items():
         b = band(curves, "success")
         i = last_full_bin(curves)
-        last = f"{b['mean'][i]:.2f} [{b['low'][i]:.2f}, {b['high'][i]:.2f}]"
-        print(
-            f"{label}: success in the last full bin ({b['steps'][i]} steps) {last} over {len(curves)} run(s)"
-        )
+        summary = summary_text(b, i, len(curves))
+        print(f"{label}: success in the last full bin ({b['steps'][i]} steps) {summary}")
     print(f"wrote {png} and {args.out / (args.name + '.json')}")
     return 0
 

@@ -33,7 +33,7 @@ def _run(folder: Path, outcomes: list[tuple[int, str]], evals: dict[int, list[fl
     return folder
 
 
-def test_curves_bin_outcomes_and_carry_the_held_apart_evaluations(tmp_path: Path) -> None:
+def test_curves_bin_outcomes_and_carry_the_held_apart_evaluations(tmp_path: Path, capsys) -> None:
     a = _run(tmp_path / "a", [(10, "success"), (20, "pedestrian"), (30, "success"), (60, "obstacle")],
              {50: [1.0, 0.0], 100: [1.0, 1.0]})  # fmt: skip
     b = _run(tmp_path / "b", [(10, "pedestrian"), (20, "pedestrian"), (60, "success")], {50: [0.0, 0.0]})
@@ -47,7 +47,11 @@ def test_curves_bin_outcomes_and_carry_the_held_apart_evaluations(tmp_path: Path
     assert curve["eval_steps"] == [50, 100] and curve["eval_success"] == [0.5, 1.0]
     assert curve["eval_episodes"] == [2, 2]
     out = tmp_path / "out"
-    assert main([f"x={a},{b}", "--bin", "50", "--out", str(out), "--name", "c"]) == 0
+    assert main([f"x={a},{b}", f"y={a}", "--bin", "50", "--out", str(out), "--name", "c"]) == 0
+    # the bracket is the runs' range, said so; one run has none (not a zero-width interval)
+    printed = capsys.readouterr().out
+    assert "x: success in the last full bin (100 steps) 0.50 (range 0.00-1.00 over 2 runs)" in printed
+    assert "y: success in the last full bin (100 steps) 0.00 (1 run)" in printed
     data = json.loads((out / "c.json").read_text())
     assert [c["eval_success"] for c in data["groups"]["x"]] == [[0.5, 1.0], [0.0]]
     assert (out / "c.png").stat().st_size > 0
