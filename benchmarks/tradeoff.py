@@ -111,6 +111,33 @@ CANDIDATES: dict[str, Candidate] = {
         "weights averaged after each step (EMA 0.999, warmed up): validation and best.pt use the average",
         train={"ema_decay": 0.999},
     ),
+    # A crop centred on the agent (+-32 m) leaves 28 % of the training goals outside it, where the
+    # heatmaps cannot put them; these four give the goal module the whole future (with the average
+    # of the weights, the best candidate above, so they compare with cpu-ema).
+    "cpu-ahead": Candidate(
+        "crops centred 16 m ahead along the observed heading (2.3 % of training goals outside, not 28 %);"
+        " EMA",
+        crop={"lookahead_m": 16.0},
+        train={"ema_decay": 0.999},
+    ),
+    "cpu-ahead-goal": Candidate(
+        "+ goal and waypoint coordinates in the decoder's tokens",
+        {"goal_coords": True},
+        crop={"lookahead_m": 16.0},
+        train={"ema_decay": 0.999},
+    ),
+    "cpu-3m": Candidate(
+        "32 x 32 cells at 3 m (+-48 m; 0.4 % of training goals outside), heatmap sigma 4/3 cells (4 m); EMA",
+        {"sigma": 4 / 3},
+        crop={"meters_per_cell": 3.0},
+        train={"ema_decay": 0.999},
+    ),
+    "cpu-3m-goal": Candidate(
+        "+ goal and waypoint coordinates in the decoder's tokens",
+        {"sigma": 4 / 3, "goal_coords": True},
+        crop={"meters_per_cell": 3.0},
+        train={"ema_decay": 0.999},
+    ),
     "cpu-cosine-64": Candidate(
         "+ 64 x 64 cells at 1 m (the same 64 m of map, twice as fine), heatmap sigma 4 cells (4 m)",
         model={"sigma": 4.0},

@@ -13,6 +13,7 @@ from predictors.dilong.crops import (
     CropSpec,
     SceneMaps,
     crop_batch,
+    crop_centres,
     crop_labels,
     heading_rotations,
     mode_map,
@@ -365,3 +366,56 @@ def test_heading_aligned_items_point_up_and_are_only_mirrored() -> None:
     np.testing.assert_allclose(back, windows.trajectories, atol=1e-4)
     plain = WindowDataset(windows, block_maps(), SPEC).batch([0, 1])
     np.testing.assert_array_equal(plain["rotation"].numpy(), np.broadcast_to(np.eye(2), (2, 2, 2)))
+
+
+# --------------------------------------------------------------------------- look-ahead crops
+AHEAD = CropSpec(grid=32, meters_per_cell=2.0, lookahead_m=16.0)
+
+
+def test_crop_centres_lie_ahead_along_the_heading_and_stay_on_agents_that_stood_still() -> None:
+    rng = np.random.default_rng(4)
+    angles = rng.uniform(-np.pi, np.pi, 12)
+    heading = np.stack([np.cos(angles), np.sin(angles)], -1)
+    start = rng.uniform(-20, 20, (12, 2))
+    walking = start[:, None] + np.linspace(0, 5.0, 5)[None, :, None] * heading[:, None]
+    centres = crop_centres(walking, AHEAD)
+    np.testing.assert_allclose(centres, walking[:, -1] + 16.0 * heading, atol=1e-12)
+    still = start[:, None] + rng.uniform(-0.1, 0.1, (12, 5, 2))
+    np.testing.assert_array_equal(crop_centres(still, AHEAD), still[:, -1])
+    np.testing.assert_array_equal(crop_centres(walking, SPEC), walking[:, -1])  # lookahead 0: on the agent
+    # the agent sits 8 cells behind the centre, on the line back along its heading
+    cells = to_cells(walking[:, -1], centres, AHEAD)
+    np.testing.assert_allclose(np.linalg.norm(cells - 16.0, axis=-1), 8.0, atol=1e-9)
+
+
+def test_look_ahead_items_round_trip_and_put_the_future_inside() -> None:
+    windows = toy_windows(40)
+    ds = WindowDataset(windows, block_maps(), AHEAD, augment=True, seed=3)
+    batch = ds.batch(range(40))
+    np.testing.assert_allclose(batch["centre"].numpy(), crop_centres(windows.obs, AHEAD))
+    back = to_meters(batch["traj"].double().numpy(), batch["centre"].numpy(), AHEAD, batch["aug"].numpy())
+    np.testing.assert_allclose(back, windows.trajectories, atol=1e-4)
+    plain = WindowDataset(windows, block_maps(), CropSpec(grid=32, meters_per_cell=2.0)).batch(range(40))
+    np.testing.assert_allclose(plain["centre"].numpy(), windows.obs[:, -1])
+
+
+@pytest.mark.parametrize("bad", [-1.0, 32.0, float("nan"), True])
+def test_look_ahead_must_keep_the_agent_inside_its_crop(bad: object) -> None:
+    with pytest.raises(ValueError, match="lookahead_m"):
+        CropSpec(grid=32, meters_per_cell=2.0, lookahead_m=bad)  # type: ignore[arg-type]
+
+
+def test_real_sdd_goals_outside_the_crop_look_ahead(data_root) -> None:
+    # What the look-ahead is for: on the Y-Net training windows, a crop centred on the agent
+    # (+-32 m) misses 28 % of the 30 s goals; centred 16 m ahead, 2.3 %.
+    from predictors.data import catalog
+
+    w = catalog.load_windows("sdd-processed", "long", "train", data_root)
+
+    def outside(spec: CropSpec) -> float:
+        cells = to_cells(w.fut[:, -1], crop_centres(w.obs, spec), spec)
+        return float(((cells < 0) | (cells >= spec.grid)).any(-1).mean())
+
+    centred, ahead = outside(CropSpec(grid=32, meters_per_cell=2.0)), outside(AHEAD)
+    assert 0.25 < centred < 0.32
+    assert ahead < 0.04

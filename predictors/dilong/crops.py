@@ -2,9 +2,15 @@
 
 The paper feeds Y-Net's U-Net the whole scene at 256x256; a CPU cannot afford that per window.
 Di-Long here sees, per window, a ``grid`` x ``grid`` crop at ``meters_per_cell`` centred on the
-agent's last observed position. The default 64 cells of 1 m cover +-32 m, what a pedestrian walks
-in the 30 s long-term horizon at ~1.1 m/s; the few futures that go farther leave the crop and keep
-their coordinates (the model clamps its heatmaps).
+agent's last observed position, or ``lookahead_m`` ahead of it along its observed heading. The
+default 64 cells of 1 m cover +-32 m, what a pedestrian walks in the 30 s long-term horizon at
+~1.1 m/s; but SDD's walkers are faster: 28 % of the Y-Net split's training goals (25 % of its
+test goals) lie more than 32 m from the last observed position along x or y, outside such a
+crop, where the heatmaps cannot place them (the encoder clamps them to the border; the
+coordinates themselves are kept). The future lies ahead, so a crop centred 16 m ahead of the
+agent (``lookahead_m=16``, the same cells) leaves 2.3 % of the training goals outside and still
+holds the observation (16 m behind the centre, 16 m inside the crop's back edge). An agent that
+barely moved has no heading and keeps a crop centred on itself.
 
 Cell frame: float coordinates, x = column, y = row, origin at the crop's top-left cell corner,
 so cell (r, c) spans [c, c + 1) x [r, r + 1) and the crop centre is (G/2, G/2). One cell is
@@ -74,6 +80,7 @@ class CropSpec:
     n_classes: int = len(SEMANTIC_CLASSES)
     subcell: int = 4  # strides of the precomputed mode map per cell: alignment within 1/(2 subcell)
     heading_aligned: bool = False  # turn each crop so the observed heading points up (docstring)
+    lookahead_m: float = 0.0  # centre each crop this far ahead along the observed heading (docstring)
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, int | np.integer) or self.grid < 32 or self.grid % 32:
@@ -86,6 +93,14 @@ class CropSpec:
             raise ValueError(f"CropSpec.subcell must be a positive integer, got {self.subcell!r}")
         if not isinstance(self.heading_aligned, bool | np.bool_):
             raise ValueError(f"CropSpec.heading_aligned must be true or false, got {self.heading_aligned!r}")
+        half = self.extent_m / 2
+        la = self.lookahead_m
+        number = isinstance(la, int | float | np.number) and not isinstance(la, bool)
+        if not (number and np.isfinite(self.lookahead_m) and 0 <= self.lookahead_m < half):
+            raise ValueError(
+                f"CropSpec.lookahead_m must be at least 0 and below half the crop side ({half:g} m, so the "
+                f"agent stays inside its crop), got {self.lookahead_m!r}"
+            )
 
     @property
     def extent_m(self) -> float:
@@ -153,6 +168,36 @@ class Augmentation:
 
 
 # --------------------------------------------------------------------------- heading frame
+def observed_headings(obs_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit headings (B, 2) of observed tracks (B, K_p, 2) and whether each agent moved (B,).
+
+    The heading is the displacement from the first to the last observed point; an agent that
+    moved less than `HEADING_MIN_DISPLACEMENT_M` (or whose track is not finite) has none, and
+    gets (0, -1) with ``moved`` False.
+    """
+    obs = np.asarray(obs_m, np.float64)
+    d = obs[:, -1] - obs[:, 0]
+    norm = np.linalg.norm(d, axis=-1)
+    moved = np.isfinite(norm) & (norm >= HEADING_MIN_DISPLACEMENT_M)
+    f = np.where(moved[:, None], d / np.where(moved, norm, 1.0)[:, None], np.array([0.0, -1.0]))
+    return f, moved
+
+
+def crop_centres(obs_m: np.ndarray, spec: CropSpec) -> np.ndarray:
+    """(B, 2) world metres of the crops' centres for observed tracks (B, K_p, 2).
+
+    The last observed position, moved ``spec.lookahead_m`` along the observed heading where the
+    agent has one: a crop centred on the agent spends half its area behind it, while a 30 s
+    future lies ahead (see `CropSpec`).
+    """
+    obs = np.asarray(obs_m, np.float64)
+    last = obs[:, -1]
+    if spec.lookahead_m == 0:
+        return last
+    f, moved = observed_headings(obs)
+    return last + np.where(moved[:, None], spec.lookahead_m * f, 0.0)
+
+
 def heading_rotations(obs_m: np.ndarray, spec: CropSpec) -> np.ndarray | None:
     """(B, 2, 2) rotations taking world offsets to the crops' axes, from observed tracks (B, K_p, 2).
 
@@ -162,11 +207,7 @@ def heading_rotations(obs_m: np.ndarray, spec: CropSpec) -> np.ndarray | None:
     """
     if not spec.heading_aligned:
         return None
-    obs = np.asarray(obs_m, np.float64)
-    d = obs[:, -1] - obs[:, 0]
-    norm = np.linalg.norm(d, axis=-1)
-    moving = np.isfinite(norm) & (norm >= HEADING_MIN_DISPLACEMENT_M)
-    f = np.where(moving[:, None], d / np.where(moving, norm, 1.0)[:, None], np.array([0.0, -1.0]))
+    f, _ = observed_headings(obs_m)
     fx, fy = f[:, 0], f[:, 1]
     # rows: the crop's x axis (right of the heading) and its y axis (behind it); det = fx^2 + fy^2 = 1
     return np.stack([np.stack([-fy, fx], -1), np.stack([-fx, -fy], -1)], axis=-2)

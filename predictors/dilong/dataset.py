@@ -26,7 +26,15 @@ import torch
 from torch.utils.data import Dataset
 
 from predictors.data.windows import Windows
-from predictors.dilong.crops import Augmentation, CropSpec, SceneMaps, crop_batch, heading_rotations, to_cells
+from predictors.dilong.crops import (
+    Augmentation,
+    CropSpec,
+    SceneMaps,
+    crop_batch,
+    crop_centres,
+    heading_rotations,
+    to_cells,
+)
 
 
 class WindowDataset(Dataset):
@@ -92,7 +100,7 @@ class WindowDataset(Dataset):
         if augs.shape != idx.shape:
             raise ValueError(f"{augs.shape[0]} augmentations for {idx.shape[0]} indices")
         w, spec = self.windows, self.spec
-        centres = w.obs[idx, -1]
+        centres = crop_centres(w.obs[idx], spec)
         rotation = heading_rotations(w.obs[idx], spec)
         traj = to_cells(self._traj[idx], centres, spec, augs, rotation)
         mask = w.neighbour_mask[idx]
@@ -100,7 +108,7 @@ class WindowDataset(Dataset):
         nb[~mask] = 0.0
         semantic = crop_batch(self.maps, [self._scene_of[i] for i in idx], centres, spec, augs, rotation)
         if rotation is None:
-            rotation = np.broadcast_to(np.eye(2), (len(idx), 2, 2))
+            rotation = np.tile(np.eye(2), (len(idx), 1, 1))  # writable: torch.from_numpy warns otherwise
         return {
             "traj": torch.from_numpy(traj.astype(np.float32)),
             "semantic": torch.from_numpy(semantic),

@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from predictors.dilong.crops import SceneMaps, crop_batch, heading_rotations, to_cells, to_meters
+from predictors.dilong.crops import (
+    SceneMaps,
+    crop_batch,
+    crop_centres,
+    heading_rotations,
+    to_cells,
+    to_meters,
+)
 from predictors.dilong.training import build_model, load_checkpoint
 from predictors.protocol import BasePredictor, Forecast, PredictionRequest, SceneContext
 
@@ -176,7 +183,7 @@ class DiLongPredictor(BasePredictor):
         out = np.empty((a, num_samples, self._pred_len, 2))
         for start in range(0, a, self.batch_size):
             sl = slice(start, start + self.batch_size)
-            centres = history[sl, -1]
+            centres = crop_centres(history[sl], self.spec)
             rotation = heading_rotations(history[sl], self.spec)
             semantic = crop_batch(self._maps, [key] * len(centres), centres, self.spec, rotation=rotation)
             valid_nb = np.where(nb_mask[sl][..., None], nb[sl], centres[:, None, None])

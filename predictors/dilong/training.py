@@ -65,7 +65,7 @@ RESUMABLE_DIFFERENCES = ("out", "epochs", "threads", "device", "data_root")
 #: what those checkpoints did (filled in when absent; any other missing field is refused).
 ADDED_FIELDS: dict[str, dict[str, Any]] = {
     "model_config": {"goal_coords": False, "use_goal": True},
-    "crop": {"heading_aligned": False},
+    "crop": {"heading_aligned": False, "lookahead_m": 0.0},
 }
 
 #: What a run writes into its folder (``--overwrite`` removes these, and only these).
@@ -615,6 +615,7 @@ def check_stored_config(
     _check_number(where, "crop 'meters_per_cell'", crop["meters_per_cell"], "float", True)
     _check_number(where, "crop 'n_classes'", crop["n_classes"], "int", True)
     _check_number(where, "crop 'subcell'", crop["subcell"], "int", True)
+    _check_number(where, "crop 'lookahead_m'", crop["lookahead_m"], "float", False)
     try:
         spec = CropSpec(**crop)
     except (ValueError, TypeError) as exc:
@@ -647,9 +648,14 @@ def predict_windows(
         idx = indices[start : start + batch_size]
         batch = dataset.batch(idx, np.zeros(len(idx), np.int64))
         cells = net.predict(batch, samples, gen).cpu().numpy().astype(np.float64)
-        centres = dataset.windows.obs[idx, -1]
         out.append(
-            to_meters(cells, centres, dataset.spec, np.zeros(len(idx), np.int64), batch["rotation"].numpy())
+            to_meters(
+                cells,
+                batch["centre"].numpy(),
+                dataset.spec,
+                np.zeros(len(idx), np.int64),
+                batch["rotation"].numpy(),
+            )
         )
     return np.concatenate(out) if out else np.zeros((0, samples, dataset.windows.pred_len, 2))
 
