@@ -139,7 +139,14 @@ def cmd_predict_calibrate(args: argparse.Namespace) -> int:
     print(f"validation: {record['windows']} windows of {', '.join(record['scenes'])}, best of "
           f"{record['samples']}, {record['seeds']} sampling seeds")  # fmt: skip
     print(format_table(["temperature", "val FDE (m)", ""], rows))
-    print(f"wrote {args.out} (temperature {record['temperature_before']:g} -> {record['temperature']:g})")
+    if record["by_waypoint"]:
+        chosen = "expectation" if record["waypoint_expectation"] else "draw"
+        rows = [[name, f"{v['val_ade_m']:.3f}", f"{v['val_fde_m']:.3f}", "<- chosen" * (name == chosen)]
+                for name, v in record["by_waypoint"].items()]  # fmt: skip
+        print(f"the waypoint at temperature {record['temperature']:g}, chosen by validation ADE:")
+        print(format_table(["waypoint", "val ADE (m)", "val FDE (m)", ""], rows))
+    print(f"wrote {args.out} (temperature {record['temperature_before']:g} -> {record['temperature']:g}, "
+          f"waypoint {'expectation' if record['waypoint_expectation'] else 'draw'})")  # fmt: skip
     return 0
 
 
@@ -275,7 +282,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predict_train)
     p = predict.add_parser(
-        "calibrate", help="choose a Di-Long checkpoint's sampling temperature on its validation windows"
+        "calibrate",
+        help="choose a Di-Long checkpoint's sampling temperature and waypoint draw on its validation windows",
     )
     p.add_argument("--checkpoint", required=True, help="a checkpoint written by `dilong predict train`")
     p.add_argument("--out", required=True, type=Path, help="where the calibrated copy is written")

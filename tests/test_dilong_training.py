@@ -248,8 +248,13 @@ def test_calibration_picks_the_best_validation_temperature_into_a_copy(
     scores = {float(t): v for t, v in record["val_fde_m"].items()}
     assert set(scores) == {0.7, 1.8} and record["temperature"] == min(scores, key=scores.__getitem__)
     assert record["split"] == "val" and record["windows"] > 0 and record["temperature_before"] == 1.8
+    # the waypoint draw at that temperature: the lower validation ADE of the two
+    ades = {name: v["val_ade_m"] for name, v in record["by_waypoint"].items()}
+    assert set(ades) == {"draw", "expectation"} and record["waypoint_expectation_before"] is False
+    assert record["waypoint_expectation"] == (min(ades, key=ades.__getitem__) == "expectation")
     calibrated = load_checkpoint(tmp_path / "t.pt")
     assert calibrated["model_config"]["temperature"] == record["temperature"]
+    assert calibrated["model_config"]["waypoint_expectation"] == record["waypoint_expectation"]
     assert calibrated["calibration"] == record
     for k, v in load_checkpoint(run / "best.pt")["model"].items():
         torch.testing.assert_close(calibrated["model"][k], v, rtol=0, atol=0)  # weights untouched

@@ -1,4 +1,4 @@
-"""Choosing a trained Di-Long's sampling temperature on its validation windows.
+"""Choosing a trained Di-Long's sampling temperature (and waypoint draw) on its validation windows.
 
 Goals and waypoints are drawn from ``sigmoid(logits / T)``; Y-Net's T = 1.8 (long term) suits
 its sharp heatmaps (a 4-pixel Gaussian at a quarter of SDD's resolution). The `cpu` preset's
@@ -8,6 +8,12 @@ by the student's best-of-K FDE on the **validation** windows (the ones training 
 checkpoint on, carved from the training split by video), never on the test split. The chosen T
 is written into a copy of the checkpoint (its ``model_config``), with a ``calibration`` record of
 every T tried; the weights are unchanged.
+
+Then, at that T, the waypoint: Y-Net's conditional draw from the waypoint map, or that map's
+expectation (``waypoint_expectation``), whichever gives the lower validation **ADE**. T is judged
+by the endpoint error because it acts on where the goals go; the waypoint, at the middle of the
+horizon, shapes the path to them, which the endpoint error does not see. A decoder that follows
+its goal and waypoint (``goal_coords``) passes a drawn waypoint's scatter straight into its path.
 
     dilong predict calibrate --checkpoint runs/x/best.pt --out runs/x/calibrated.pt
 """
@@ -48,7 +54,8 @@ def calibrate_temperature(
     """Score each temperature on the checkpoint's validation windows, write the best into ``out``.
 
     Returns the ``calibration`` record stored with it: the temperatures, the validation FDE
-    (metres, mean over ``seeds`` sampling seeds) of each, the chosen one and the one before.
+    (metres, mean over ``seeds`` sampling seeds) of each, the chosen one and the one before; and
+    the waypoint draw chosen at that temperature by validation ADE (``by_waypoint``: both scores).
     """
     if not temperatures or any(not (t > 0) for t in temperatures):
         raise ValueError(f"temperatures must be positive numbers, got {list(temperatures)}")
@@ -75,6 +82,19 @@ def calibrate_temperature(
         scores[float(t)] = [validate(net, dataset, rows, samples, seed)["val_fde_m"] for seed in range(seeds)]
     mean = {t: float(np.mean(v)) for t, v in scores.items()}
     best = min(mean, key=mean.__getitem__)
+    net.config.temperature = best
+    waypoint_before = bool(net.config.waypoint_expectation)
+    by_waypoint: dict[str, dict[str, float]] = {}
+    if net.config.use_goal and net.config.use_waypoint:
+        for name, expectation in (("draw", False), ("expectation", True)):
+            net.config.waypoint_expectation = expectation
+            runs = [validate(net, dataset, rows, samples, seed) for seed in range(seeds)]
+            by_waypoint[name] = {k: float(np.mean([r[k] for r in runs])) for k in ("val_ade_m", "val_fde_m")}
+    waypoint = (
+        min(by_waypoint, key=lambda n: by_waypoint[n]["val_ade_m"]) == "expectation"
+        if by_waypoint
+        else waypoint_before
+    )
     record = {
         "split": "val",
         "windows": len(val),
@@ -85,9 +105,16 @@ def calibrate_temperature(
         "temperature_before": before,
         "temperature": best,
         "val_fde_m": {str(t): v for t, v in mean.items()},
+        "waypoint_expectation_before": waypoint_before,
+        "waypoint_expectation": waypoint,
+        "by_waypoint": by_waypoint,  # at the chosen T: validation ADE and FDE (m) of each waypoint draw
     }
     calibrated = {k: v for k, v in payload.items() if k != "checksums"}
-    calibrated["model_config"] = {**payload["model_config"], "temperature": best}
+    calibrated["model_config"] = {
+        **payload["model_config"],
+        "temperature": best,
+        "waypoint_expectation": waypoint,
+    }
     calibrated["calibration"] = record
     save_checkpoint(out, calibrated)
     return record
