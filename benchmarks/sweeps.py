@@ -60,13 +60,16 @@ def train_point(
 ) -> Path:
     """Train (or finish training) one Di-Long of a sweep; returns its best checkpoint.
 
-    ``train``: `DiLongTrainConfig` fields over the preset's (e.g. ``{"lr_schedule": "cosine"}``).
+    ``train``: `DiLongTrainConfig` fields over the preset's (e.g. ``{"lr_schedule": "cosine"}``);
+    its ``preset`` names the preset (default ``cpu``).
     """
     from predictors.dilong.training import DiLongTrainConfig, resolve_config, train_dilong
 
-    explicit = {"epochs": budget.epochs, **(train or {})}
+    train = dict(train or {})
+    preset = train.pop("preset", "cpu")
+    explicit = {"epochs": budget.epochs, **train}
     config = DiLongTrainConfig(
-        preset="cpu",
+        preset=preset,
         dataset=dataset,
         setting="long",
         out=str(out),

@@ -9,7 +9,7 @@ above a finished run's trains it further), and is then
 
 - calibrated: its sampling temperature chosen on the validation windows
   (`predictors.dilong.calibration`, ``calibrated.pt`` beside ``best.pt``), as the shipped
-  default was (the row "shipped before" is its weights before);
+  default was (the row "shipped before" is the default before it, `PREVIOUS_DEFAULT`);
 - scored on the long-term test split: best-of-20 ADE/FDE (px), KDE-NLL and miss rate, mean +- std
   over ``--seeds`` sampling seeds of its calibrated best-validation checkpoint;
 - timed: one forecast of 20 pedestrians x 20 samples x 30 s on the test scene with the most
@@ -68,14 +68,16 @@ SHIPPED_ROWS = ("shipped", "shipped before")
 
 @dataclass(frozen=True)
 class Candidate:
-    """A `cpu`-preset variant: what it changes, and its DiLongConfig, CropSpec, DiLongTrainConfig
-    and WindowConfig overrides."""
+    """A preset variant: what it changes, and its DiLongConfig, CropSpec, DiLongTrainConfig and
+    WindowConfig overrides. Every candidate varies `cpu-v1`, the `cpu` preset this study started
+    from (before its crops looked ahead), so a rerun trains what the table's row measured."""
 
     change: str
     model: dict[str, Any] = field(default_factory=dict)
     crop: dict[str, Any] = field(default_factory=dict)
     train: dict[str, Any] = field(default_factory=dict)
     window: dict[str, Any] = field(default_factory=dict)
+    preset: str = "cpu-v1"
 
 
 CANDIDATES: dict[str, Candidate] = {
@@ -123,6 +125,12 @@ CANDIDATES: dict[str, Candidate] = {
     "cpu-ahead-goal": Candidate(
         "+ goal and waypoint coordinates in the decoder's tokens",
         {"goal_coords": True},
+        crop={"lookahead_m": 16.0},
+        train={"ema_decay": 0.999},
+    ),
+    "cpu-ahead-goal-none": Candidate(
+        "the same without distillation (the student alone): distillation's gain at this preset",
+        {"goal_coords": True, "distillation": "none"},
         crop={"lookahead_m": 16.0},
         train={"ema_decay": 0.999},
     ),
@@ -191,7 +199,7 @@ def run(
     import torch
 
     from benchmarks.throughput.latency import latency_request, latency_windows
-    from predictors.dilong.serving import DEFAULT_CHECKPOINT, FIRST_DEFAULT, SHIPPED_DIR
+    from predictors.dilong.serving import DEFAULT_CHECKPOINT, PREVIOUS_DEFAULT, SHIPPED_DIR
     from predictors.dilong.training import load_checkpoint
     from predictors.evaluation import EvalConfig, load_eval_windows
     from predictors.registry import make_predictor
@@ -202,14 +210,15 @@ def run(
     train_set = "sdd" if dataset == "sdd" else "synthetic"
     jobs = [training_job(f"train:{folder}", runs / folder, train_set, budget, data_root,
                          window=CANDIDATES[n].window or None, model=CANDIDATES[n].model,
-                         crop=CANDIDATES[n].crop, seed=seed, train=CANDIDATES[n].train or None)
+                         crop=CANDIDATES[n].crop, seed=seed,
+                         train={"preset": CANDIDATES[n].preset, **CANDIDATES[n].train})
             for n in names for seed, folder in _seed_folders(n, seeds_of(n))]  # fmt: skip
     grid = run_jobs(jobs, runs, runner, progress, "trade-off trainings")
     torch.set_num_threads(threads)
     checkpoints = {"shipped": Path(DEFAULT_CHECKPOINT)}
     calibrations = {"shipped": load_checkpoint(DEFAULT_CHECKPOINT).get("calibration")}
-    before = SHIPPED_DIR / f"{FIRST_DEFAULT}.pt"
-    if dataset == "sdd" and before.is_file():  # the shipped weights before their temperature was chosen
+    before = SHIPPED_DIR / f"{PREVIOUS_DEFAULT}.pt"
+    if dataset == "sdd" and before.is_file():  # the default before the current one
         checkpoints["shipped before"] = before
     trained: dict[str, list[str]] = {}  # candidate -> the run folders of its finished seeds
     for n in names:
@@ -233,7 +242,7 @@ def run(
         if label == "shipped":
             record["change"] = f"the default shipped checkpoint ({DEFAULT_CHECKPOINT.stem})"
         else:
-            record["change"] = f"{FIRST_DEFAULT}: the same weights at Y-Net's temperature, before calibration"
+            record["change"] = f"{PREVIOUS_DEFAULT}: the default before (cpu-v1 preset, crops on the agent)"
         records.append(record)
     for n, folders in trained.items():
         c = CANDIDATES[n]

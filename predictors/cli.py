@@ -232,7 +232,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predict_eval)
     p = predict.add_parser("train", help="train the Di-Long teacher/student pair on the processed SDD splits")
-    p.add_argument("--config", default="cpu", choices=["cpu", "paper"], help="size preset (default: cpu)")
+    p.add_argument(
+        "--config",
+        default="cpu",
+        choices=["cpu", "cpu-v1", "paper"],
+        help="size preset (default: cpu; cpu-v1: cpu before its long-term crops looked ahead)",
+    )
     p.add_argument(
         "--dataset",
         default="sdd",

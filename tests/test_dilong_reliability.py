@@ -186,7 +186,9 @@ def test_the_shipped_checkpoint_carries_checksums() -> None:
     from predictors.dilong.serving import DEFAULT_CHECKPOINT
 
     payload = load_checkpoint(DEFAULT_CHECKPOINT)
-    assert payload["version"] == CHECKPOINT_VERSION and payload["history"] == [payload["metrics"]]
+    # its metrics are its epoch's, the last row of the history it was kept from
+    assert payload["version"] == CHECKPOINT_VERSION and payload["history"][-1] == payload["metrics"]
+    assert len(payload["history"]) == payload["epoch"] + 1
 
 
 # --------------------------------------------------------------------------- 2. run folders

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import subprocess
@@ -346,3 +347,22 @@ def test_the_weight_average_warms_up_from_the_first_steps() -> None:
     assert steps == sorted(steps)
     # the share of the initial weights left after 700 steps: negligible, not 0.999 ** 700 ~ 0.5
     assert float(np.prod(steps[:700])) < 1e-3 < 0.999**700
+
+
+def test_the_cpu_preset_looks_ahead_in_the_long_term_only_and_cpu_v1_keeps_the_old_sizes() -> None:
+    from predictors.dilong.training import DiLongTrainConfig, crop_spec, model_config, resolve_config
+
+    def sizes(preset: str, setting: str, **overrides: object) -> tuple:
+        cfg = resolve_config(DiLongTrainConfig(preset=preset, setting=setting, **overrides))  # type: ignore[arg-type]
+        return crop_spec(cfg), model_config(cfg, 5, 30)
+
+    (crop, model), (old_crop, old_model) = sizes("cpu", "long"), sizes("cpu-v1", "long")
+    assert (crop.lookahead_m, model.goal_coords) == (16.0, True)
+    assert (old_crop.lookahead_m, old_model.goal_coords) == (0.0, False)
+    # everything else as cpu-v1: the same cells, U-Net and decoder, so the same cost
+    assert (crop.grid, crop.meters_per_cell) == (old_crop.grid, old_crop.meters_per_cell) == (32, 2.0)
+    assert dataclasses.replace(model, goal_coords=False) == old_model
+    assert sizes("cpu", "short") == sizes("cpu-v1", "short")  # 4.8 s futures stay inside +-8 m
+    # an explicit override still wins over the preset's setting-specific options
+    _, plain = sizes("cpu", "long", model={"goal_coords": False})
+    assert plain.goal_coords is False

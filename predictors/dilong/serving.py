@@ -33,8 +33,10 @@ from predictors.protocol import BasePredictor, Forecast, PredictionRequest, Scen
 #: Where the shipped checkpoints live; each may be named without folder or ``.pt`` suffix.
 SHIPPED_DIR = Path(__file__).with_name("checkpoints")
 #: The shipped long-term SDD checkpoint (trained with the ``cpu`` preset, its sampling temperature
-#: chosen on validation; see the README).
-DEFAULT_CHECKPOINT = SHIPPED_DIR / "sdd_long_cpu_v2.pt"
+#: and waypoint draw chosen on validation; see the README).
+DEFAULT_CHECKPOINT = SHIPPED_DIR / "sdd_long_cpu_v3.pt"
+#: The default before it (the ``cpu-v1`` preset: crops centred on the agent), still shipped by name.
+PREVIOUS_DEFAULT = "sdd_long_cpu_v2"
 #: The default before it (the same weights, Y-Net's temperature 1.8): what every env config and
 #: policy run that named no checkpoint used until training began to pin the default by name.
 FIRST_DEFAULT = "sdd_long_cpu"

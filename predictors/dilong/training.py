@@ -76,7 +76,7 @@ RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "config.json", "tensorboard")
 class DiLongTrainConfig:
     """One training run. ``preset`` fills model, crop and optimiser sizes (see `PRESETS`)."""
 
-    preset: str = "cpu"  # "cpu" (minutes on 2 cores) or "paper" (the paper's sizes, for a GPU)
+    preset: str = "cpu"  # "cpu" (minutes on 2 cores), "cpu-v1" (cpu before its crops looked ahead) or "paper"
     dataset: str = "sdd"  # see TRAIN_DATASETS: the processed SDD splits, raw SDD, inD or the plaza
     setting: str = "long"  # "long" (1 fps, 5 + 30) or "short" (2.5 fps, 8 + 12)
     window: dict = field(default_factory=dict)  # WindowConfig overrides (not for the fixed "sdd" files)
@@ -123,26 +123,40 @@ TRAIN_DATASETS: dict[str, str] = {
 #: Learning-rate schedules (`DiLongTrainConfig.lr_schedule`).
 LR_SCHEDULES = ("constant", "cosine")
 
-#: Presets: model/crop/optimiser sizes. ``cpu`` was chosen by the measured trade-off in the README.
+#: The `cpu` preset's sizes before its long-term crops looked ahead (kept as the `cpu-v1` preset:
+#: what `sdd_long_cpu` and `sdd_long_cpu_v2` were trained with).
+_CPU_V1: dict[str, dict[str, Any]] = {
+    "train": {"epochs": 40, "batch_size": 16, "lr": 5e-4},
+    "crop": {"long": {"grid": 32, "meters_per_cell": 2.0}, "short": {"grid": 32, "meters_per_cell": 0.5}},
+    "model": {
+        "unet_encoder": (16, 16, 32, 32, 32),
+        "unet_decoder": (32, 32, 32, 16, 16),
+        "unet_centre": 64,
+        "d_model": 32,
+        "n_layers": 1,
+        "n_heads": 2,
+        "ff_mult": 2,
+        "patch_size": 8,
+        "ttst_draws": 1000,
+        "kmeans_iters": 5,
+        # three future positions a token: a third of the decode steps (see the README's trade-off)
+        "chunk": 3,
+    },
+    "setting_model": {},
+}
+
+#: Presets: model/crop/optimiser sizes, the crop and ``setting_model`` (model options of one
+#: setting only) per setting. ``cpu`` was chosen by the measured trade-off in the README: long-term
+#: crops centred 16 m ahead of the agent (one centred on it leaves 28 % of SDD's 30 s goals outside)
+#: and the goal and waypoint coordinates in the decoder's tokens (so it follows them); the short
+#: term keeps `cpu-v1`'s (its 4.8 s futures stay well inside +-8 m).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
-        "train": {"epochs": 40, "batch_size": 16, "lr": 5e-4},
-        "crop": {"long": {"grid": 32, "meters_per_cell": 2.0}, "short": {"grid": 32, "meters_per_cell": 0.5}},
-        "model": {
-            "unet_encoder": (16, 16, 32, 32, 32),
-            "unet_decoder": (32, 32, 32, 16, 16),
-            "unet_centre": 64,
-            "d_model": 32,
-            "n_layers": 1,
-            "n_heads": 2,
-            "ff_mult": 2,
-            "patch_size": 8,
-            "ttst_draws": 1000,
-            "kmeans_iters": 5,
-            # three future positions a token: a third of the decode steps (see the README's trade-off)
-            "chunk": 3,
-        },
+        **_CPU_V1,
+        "crop": {**_CPU_V1["crop"], "long": {**_CPU_V1["crop"]["long"], "lookahead_m": 16.0}},
+        "setting_model": {"long": {"goal_coords": True}},
     },
+    "cpu-v1": _CPU_V1,
     "paper": {
         "train": {"epochs": 500, "batch_size": 8, "lr": 1e-4},
         "crop": {
@@ -150,6 +164,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "short": {"grid": 256, "meters_per_cell": 0.1},
         },
         "model": {},
+        "setting_model": {},
     },
 }
 
@@ -189,7 +204,7 @@ def resolve_config(config: DiLongTrainConfig, overrides: dict[str, Any] | None =
         if key not in explicit:
             values[key] = value
     values["crop"] = {**preset["crop"][config.setting], **config.crop}
-    values["model"] = {**preset["model"], **config.model}
+    values["model"] = {**preset["model"], **preset["setting_model"].get(config.setting, {}), **config.model}
     resolved = DiLongTrainConfig(**values)
     check_config(resolved)
     return resolved
