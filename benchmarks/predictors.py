@@ -245,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
         "seeds": seeds,
         "plots": ["predictors_fde.png"],
         "differs_from_paper": "Di-Long rows are checkpoints trained on this machine (each record names its "
-        "checkpoint; the shipped ones: the cpu preset, 32 x 32 agent-centred crops), not the paper's 500 "
-        "epochs at 256 x 256 on a GPU; the SDD test split holds the videos present in the shared data",
+        "checkpoint; the shipped ones: the cpu preset, 32 x 32 crops around the agent, in the long term "
+        "centred 16 m ahead of it), not the paper's 500 epochs at 256 x 256 on a GPU; the SDD test split "
+        "holds the videos present in the shared data",
         "records": records,
     }
     args.out.mkdir(parents=True, exist_ok=True)

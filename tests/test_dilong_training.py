@@ -366,3 +366,8 @@ def test_the_cpu_preset_looks_ahead_in_the_long_term_only_and_cpu_v1_keeps_the_o
     # an explicit override still wins over the preset's setting-specific options
     _, plain = sizes("cpu", "long", model={"goal_coords": False})
     assert plain.goal_coords is False
+    # a goal-free model (the ablation's first rows) takes no goal coordinates from the preset
+    _, goal_free = sizes(
+        "cpu", "long", model={"use_goal": False, "use_waypoint": False, "distillation": "none"}
+    )
+    assert (goal_free.use_goal, goal_free.goal_coords) == (False, False)

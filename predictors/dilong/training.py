@@ -205,6 +205,8 @@ def resolve_config(config: DiLongTrainConfig, overrides: dict[str, Any] | None =
             values[key] = value
     values["crop"] = {**preset["crop"][config.setting], **config.crop}
     values["model"] = {**preset["model"], **preset["setting_model"].get(config.setting, {}), **config.model}
+    if values["model"].get("use_goal") is False and "goal_coords" not in config.model:
+        values["model"]["goal_coords"] = False  # the preset's goal coordinates need a goal module
     resolved = DiLongTrainConfig(**values)
     check_config(resolved)
     return resolved
