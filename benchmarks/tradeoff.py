@@ -134,6 +134,19 @@ CANDIDATES: dict[str, Candidate] = {
         crop={"lookahead_m": 16.0},
         train={"ema_decay": 0.999},
     ),
+    # the two above trained on to 200 epochs (their last quarter at 100 was still gaining)
+    "cpu-ahead-goal-200": Candidate(
+        "cpu-ahead-goal trained to 200 epochs",
+        {"goal_coords": True},
+        crop={"lookahead_m": 16.0},
+        train={"ema_decay": 0.999, "epochs": 200},
+    ),
+    "cpu-ahead-goal-none-200": Candidate(
+        "cpu-ahead-goal-none trained to 200 epochs",
+        {"goal_coords": True, "distillation": "none"},
+        crop={"lookahead_m": 16.0},
+        train={"ema_decay": 0.999, "epochs": 200},
+    ),
     "cpu-3m": Candidate(
         "32 x 32 cells at 3 m (+-48 m; 0.4 % of training goals outside), heatmap sigma 4/3 cells (4 m); EMA",
         {"sigma": 4 / 3},
@@ -346,19 +359,25 @@ def plot(records: list[dict[str, Any]], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(11, 5))
     trained = [r for r in records if "val_fde_m" in r]
     px = all(r.get("val_fde_px") for r in trained)
-    for r in trained:
+    colours = plt.get_cmap("tab20").colors  # up to 20 distinct lines (tab10 repeats after 10)
+    for i, r in enumerate(trained):
         ys = r["val_fde_px"] if px else r["val_fde_m"]
         # a candidate that re-cuts the windows validates on its own (re-cut) validation windows
         own = ", on its re-cut validation windows" if (r.get("window") or {}).get("stride") else ""
-        ax.plot(range(1, len(ys) + 1), ys, lw=1.2, label=f"{r['candidate']} (test FDE {r['fde']:.1f}{own})")
+        earlier = " *" if r.get("earlier") else ""
+        ax.plot(range(1, len(ys) + 1), ys, lw=1.1, color=colours[i % len(colours)],
+                ls="--" if r.get("earlier") else "-",
+                label=f"{r['candidate']}{earlier} (test FDE {r['fde']:.1f}{own})")  # fmt: skip
+    ax.set_yscale("log")  # the first epochs are 5-10x the plateau; a log axis keeps the plateau readable
     ax.set_xlabel("epoch")
-    ax.set_ylabel(f"validation FDE, best of 20 ({'px' if px else 'm'})")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.set_ylabel(f"validation FDE, best of 20 ({'px' if px else 'm'}, log scale)")
+    ax.set_title(title + ("\n(dashed, *: rows of an earlier run)" if any(r.get("earlier") for r in trained)
+                          else ""), fontsize=10)  # fmt: skip
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7.5, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     save_figure(fig, path)
 
 
@@ -424,7 +443,9 @@ def main(argv: list[str] | None = None) -> int:
         records[after:after] = earlier
         seeds = {**{r["candidate"]: r.get("training_seeds", 1) for r in earlier}, **seeds}
     data = SDD_LONG_DATA if dataset == "sdd" else "the embedded plaza"
-    differs = (f"the paper trains 500 epochs at 256 x 256 on a GPU; here {budget.epochs} epochs of the cpu "
+    epochs = sorted({int(r["epochs"]) for r in records if "epochs" in r} | {budget.epochs})
+    span = f"{epochs[0]}" if len(epochs) == 1 else f"{epochs[0]}-{epochs[-1]} (each row's)"
+    differs = (f"the paper trains 500 epochs at 256 x 256 on a GPU; here {span} epochs of the cpu-v1 "
                "preset's variants on 2 CPU cores, "
                + ", ".join(f"{n} {k} training seed{'s' * (k > 1)}" for n, k in seeds.items()))  # fmt: skip
     payload = {"benchmark": NAME, "quick": args.quick, "machine": machine_info(), "dataset": dataset,
