@@ -205,8 +205,9 @@ def test_bad_dataset_or_window_options_are_named(dataset: str, window: dict, mat
 def test_goal_coordinates_train_serve_and_older_checkpoints_load_without_them(
     tmp_path: Path, data_root: Path, cache_dir: Path
 ) -> None:
-    """A goal_coords model trains and serves; a checkpoint written before the field existed
-    (its model_config lacks it) loads as the model it was (goal_coords False), same forecasts."""
+    """A goal_coords model trains and serves; a checkpoint written before the fields existed
+    (its model_config lacks goal_coords, its crop lookahead_m) loads as the model it was
+    (goal_coords False, crops on the agent), same forecasts."""
     from predictors.dilong.serving import DiLongPredictor
     from predictors.dilong.training import build_model, save_checkpoint
     from predictors.protocol import PredictionRequest
@@ -222,10 +223,14 @@ def test_goal_coordinates_train_serve_and_older_checkpoints_load_without_them(
         DiLongPredictor(gc / "best.pt").predict(req, 4, np.random.default_rng(0)).samples
     ).all()
 
-    plain = train_dilong(_config(tmp_path / "plain", data_root, epochs=1), progress=False)
+    before = _config(tmp_path / "plain", data_root, epochs=1)  # as the cpu preset was (cpu-v1)
+    before.model = {**before.model, "goal_coords": False}
+    before.crop = {**before.crop, "lookahead_m": 0.0}
+    plain = train_dilong(before, progress=False)
     payload = load_checkpoint(plain / "best.pt")
     payload.pop("checksums")
     assert payload["model_config"].pop("goal_coords") is False
+    assert payload["crop"].pop("lookahead_m") == 0.0
     save_checkpoint(tmp_path / "older.pt", payload)
     old = DiLongPredictor(tmp_path / "older.pt").predict(req, 4, np.random.default_rng(0)).samples
     new = DiLongPredictor(plain / "best.pt").predict(req, 4, np.random.default_rng(0)).samples
