@@ -139,14 +139,14 @@ def cmd_predict_calibrate(args: argparse.Namespace) -> int:
     print(f"validation: {record['windows']} windows of {', '.join(record['scenes'])}, best of "
           f"{record['samples']}, {record['seeds']} sampling seeds")  # fmt: skip
     print(format_table(["temperature", "val FDE (m)", ""], rows))
+    chosen = "expectation" if record["waypoint_expectation"] else "draw"
     if record["by_waypoint"]:
-        chosen = "expectation" if record["waypoint_expectation"] else "draw"
         rows = [[name, f"{v['val_ade_m']:.3f}", f"{v['val_fde_m']:.3f}", "<- chosen" * (name == chosen)]
                 for name, v in record["by_waypoint"].items()]  # fmt: skip
         print(f"the waypoint at temperature {record['temperature']:g}, chosen by validation ADE:")
         print(format_table(["waypoint", "val ADE (m)", "val FDE (m)", ""], rows))
     print(f"wrote {args.out} (temperature {record['temperature_before']:g} -> {record['temperature']:g}, "
-          f"waypoint {'expectation' if record['waypoint_expectation'] else 'draw'})")  # fmt: skip
+          f"waypoint {chosen})")  # fmt: skip
     return 0
 
 

@@ -38,6 +38,8 @@ from predictors.dilong.training import (
     validate,
 )
 
+#: The validation scores (metres) recorded for each waypoint draw.
+METRICS_M = ("val_ade_m", "val_fde_m")
 #: The temperatures tried by default: around 1 (the map as trained) and up to Y-Net's 1.8.
 TEMPERATURES = (0.5, 0.7, 1.0, 1.3, 1.8)
 
@@ -76,11 +78,11 @@ def calibrate_temperature(
     dataset = WindowDataset(val, scene_maps(config, root), spec)
     rows = np.arange(len(val))
     before = float(net.config.temperature)
-    scores: dict[float, list[float]] = {}
+    runs: dict[float, list[dict]] = {}  # every validation score of each T, with the waypoint as stored
     for t in tqdm(temperatures, desc="temperatures", disable=not progress):
         net.config.temperature = float(t)
-        scores[float(t)] = [validate(net, dataset, rows, samples, seed)["val_fde_m"] for seed in range(seeds)]
-    mean = {t: float(np.mean(v)) for t, v in scores.items()}
+        runs[float(t)] = [validate(net, dataset, rows, samples, seed) for seed in range(seeds)]
+    mean = {t: float(np.mean([r["val_fde_m"] for r in v])) for t, v in runs.items()}
     best = min(mean, key=mean.__getitem__)
     net.config.temperature = best
     waypoint_before = bool(net.config.waypoint_expectation)
@@ -88,8 +90,13 @@ def calibrate_temperature(
     if net.config.use_goal and net.config.use_waypoint:
         for name, expectation in (("draw", False), ("expectation", True)):
             net.config.waypoint_expectation = expectation
-            runs = [validate(net, dataset, rows, samples, seed) for seed in range(seeds)]
-            by_waypoint[name] = {k: float(np.mean([r[k] for r in runs])) for k in ("val_ade_m", "val_fde_m")}
+            # the stored waypoint draw at the best T was scored above (same seeds): not run again
+            scored = (
+                runs[best]
+                if expectation == waypoint_before
+                else [validate(net, dataset, rows, samples, seed) for seed in range(seeds)]
+            )
+            by_waypoint[name] = {k: float(np.mean([r[k] for r in scored])) for k in METRICS_M}
     waypoint = (
         min(by_waypoint, key=lambda n: by_waypoint[n]["val_ade_m"]) == "expectation"
         if by_waypoint
