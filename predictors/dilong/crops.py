@@ -96,10 +96,10 @@ class CropSpec:
         half = self.extent_m / 2
         la = self.lookahead_m
         number = isinstance(la, int | float | np.number) and not isinstance(la, bool)
-        if not (number and np.isfinite(self.lookahead_m) and 0 <= self.lookahead_m < half):
+        if not (number and np.isfinite(la) and 0 <= la < half):
             raise ValueError(
                 f"CropSpec.lookahead_m must be at least 0 and below half the crop side ({half:g} m, so the "
-                f"agent stays inside its crop), got {self.lookahead_m!r}"
+                f"agent stays inside its crop), got {la!r}"
             )
 
     @property

@@ -37,8 +37,8 @@ SHIPPED_DIR = Path(__file__).with_name("checkpoints")
 DEFAULT_CHECKPOINT = SHIPPED_DIR / "sdd_long_cpu_v3.pt"
 #: The default before it (the ``cpu-v1`` preset: crops centred on the agent), still shipped by name.
 PREVIOUS_DEFAULT = "sdd_long_cpu_v2"
-#: The default before it (the same weights, Y-Net's temperature 1.8): what every env config and
-#: policy run that named no checkpoint used until training began to pin the default by name.
+#: The first default (``sdd_long_cpu_v2``'s weights at Y-Net's temperature 1.8): what every env
+#: config and policy run that named no checkpoint used until training began to pin the default by name.
 FIRST_DEFAULT = "sdd_long_cpu"
 #: The shipped checkpoint a predictor without one is given, by the setting's frames per second
 #: (long term 1 fps, short term 2.5 fps), where one is shipped.
