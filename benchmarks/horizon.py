@@ -10,8 +10,8 @@ rests on: the table does). ``--dataset ind`` (where the data root has inD, the p
 for this figure) and the plaza cut every horizon from their scenes. The baselines (cv,
 cv-sampled fitted on that horizon's training windows, linear) and a Di-Long trained with the
 ``cpu`` preset on that horizon's training windows are scored on its test windows. The crop grows
-with longer horizons (2 m per cell x max(t_f, 30 s) / 30 s) so the 32-cell grid keeps covering
-the walk.
+with longer horizons (`horizon_crop`: the preset's cells and look-ahead, 2 m and 16 m, x
+max(t_f, 30 s) / 30 s) so the 32-cell grid keeps covering the walk.
 
     python -m benchmarks.horizon [--data-root R] [--out DIR] [--epochs 15] [--quick]
         [--backend ray [--address ADDR]]
@@ -57,7 +57,6 @@ BASELINES = ("cv", "cv-sampled", "linear")
 DATASETS = {"sdd": ("sdd", "sdd-raw"), "ind": ("ind", "ind"), "synthetic": ("synthetic", "synthetic")}
 OBS_LEN = 5
 YNET_HORIZON = 30  # seconds of future the processed Y-Net windows hold (SDD horizons up to it use them)
-BASE_METERS_PER_CELL = 2.0  # the cpu preset's long-term crop, made for t_f = 30 s
 
 
 def run(
@@ -120,7 +119,7 @@ def jobs(
             )
         if not with_dilong:
             continue
-        crop = {"meters_per_cell": BASE_METERS_PER_CELL * max(horizon, 30) / 30}
+        crop = horizon_crop(horizon)
         for seed in range(training_seeds):
             train = training_job(seeded(f"{horizon} s: dilong training", seed),
                                  runs / seeded(f"horizon_{horizon}s", seed, "-"), train_dataset,
@@ -134,6 +133,19 @@ def jobs(
     for _, pair in sorted(trainings, key=lambda item: item[0]):
         planned += pair
     return planned
+
+
+def horizon_crop(horizon: int) -> dict[str, float]:
+    """The ``cpu`` preset's long-term crop (made for t_f = 30 s) scaled to cover a ``horizon`` s walk.
+
+    Cells and look-ahead grow by max(t_f, 30 s) / 30 s, so the grid spans the same share of a longer
+    walk; shorter horizons keep the preset's (their walks lie well inside it).
+    """
+    from predictors.dilong.training import PRESETS
+
+    base = PRESETS["cpu"]["crop"]["long"]
+    factor = max(horizon, YNET_HORIZON) / YNET_HORIZON
+    return {"meters_per_cell": base["meters_per_cell"] * factor, "lookahead_m": base["lookahead_m"] * factor}
 
 
 def sources(dataset: str, horizon: int) -> tuple[str, str]:

@@ -102,6 +102,27 @@ def test_sdd_horizons_up_to_30_s_train_and_score_on_the_ynet_windows_cut(
     assert horizon.sources("synthetic", 10) == horizon.DATASETS["synthetic"]
 
 
+@pytest.mark.parametrize("seconds", [10, 30, 40, 60])
+def test_each_horizons_crop_reaches_a_brisk_walk_ahead_and_keeps_the_agent_inside(seconds: int) -> None:
+    """The crop a horizon trains with (`horizon.horizon_crop`, planned into its training job) is a
+    valid look-ahead crop whose forward edge lies beyond a 1.5 m/s walk of that horizon; up to 30 s
+    it is the preset's own."""
+    from benchmarks.sweeps import SweepBudget
+    from predictors.dilong.crops import CropSpec
+    from predictors.dilong.training import PRESETS
+
+    crop = horizon.horizon_crop(seconds)
+    preset = PRESETS["cpu"]["crop"]["long"]
+    spec = CropSpec(grid=preset["grid"], **crop)  # validates: the agent lies inside
+    half = spec.grid * spec.meters_per_cell / 2
+    assert spec.lookahead_m + half >= 1.5 * seconds
+    if seconds <= 30:
+        assert crop == {"meters_per_cell": preset["meters_per_cell"], "lookahead_m": preset["lookahead_m"]}
+    (training,) = [j for j in horizon.jobs("synthetic", [seconds], SweepBudget(), None, Path("runs"), 5)
+                   if j.name.endswith("dilong training")]  # fmt: skip
+    assert training.config["crop"] == crop
+
+
 def test_teacher_length_quick_sweeps_the_anchor(tmp_path: Path, cache_dir: Path) -> None:
     out = tmp_path / "results"
     argv = [
