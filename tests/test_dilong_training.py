@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -55,6 +56,25 @@ def test_resume_matches_an_uninterrupted_run(tmp_path: Path, data_root: Path, ca
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_resume_refuses_to_restart_over_a_trained_best_without_last(
+    tmp_path: Path, data_root: Path, cache_dir: Path
+) -> None:
+    """A best.pt past epoch 1 with last.pt gone is refused, not overwritten by a restart; a
+    first-epoch best.pt (a kill between the two writes of epoch 1) still restarts."""
+    first = train_dilong(_config(tmp_path / "first", data_root, epochs=1), progress=False)
+    (first / "last.pt").unlink()  # the kill after epoch 1's best.pt, before its last.pt
+    train_dilong(_config(first, data_root, epochs=1), resume=True, progress=False)
+    assert load_checkpoint(first / "last.pt")["epoch"] == 0
+
+    out = train_dilong(_config(tmp_path / "run", data_root, epochs=2), progress=False)
+    shutil.copyfile(out / "last.pt", out / "best.pt")  # a best.pt from epoch 2, then last.pt removed
+    (out / "last.pt").unlink()
+    kept = (out / "best.pt").read_bytes()
+    with pytest.raises(ValueError, match=r"best\.pt from epoch 2 but no last\.pt.*--overwrite"):
+        train_dilong(_config(out, data_root, epochs=3), resume=True, progress=False)
+    assert (out / "best.pt").read_bytes() == kept
 
 
 def test_cosine_schedule_decays_to_its_final_rate_and_resumes_exactly(

@@ -938,6 +938,7 @@ def _previous_run(
         saved = payload["train_config"]
     elif (out / "config.json").is_file():
         payload = None  # killed during its first epoch: nothing committed, it starts again
+        _refuse_restart_over_best(out)
         try:
             saved = json.loads((out / "config.json").read_text(encoding="utf-8"))["train_config"]
         except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -968,6 +969,30 @@ def _previous_run(
     if payload is not None and not isinstance(payload.get("history"), list):
         raise ValueError(f"--resume: {last} has no metrics history; " + _REWRITE_HINT.format(path=last))
     return payload
+
+
+def _refuse_restart_over_best(out: Path) -> None:
+    """Refuse to restart a run whose ``last.pt`` is gone but whose ``best.pt`` is past epoch 1.
+
+    A kill in the first epoch may leave that epoch's ``best.pt`` (it is written before ``last.pt``);
+    a later ``best.pt`` without ``last.pt`` means the resumable state was removed, and restarting
+    from epoch 1 would overwrite the trained weights.
+    """
+    best = out / "best.pt"
+    if not best.is_file():
+        return
+    try:
+        epoch = int(load_checkpoint(best)["epoch"])
+    except (OSError, ValueError, KeyError, TypeError):
+        epoch = None  # unreadable: not a first-epoch file written by this run either
+    if epoch == 0:
+        return
+    trained = "an unreadable best.pt" if epoch is None else f"best.pt from epoch {epoch + 1}"
+    raise ValueError(
+        f"--resume: {out} holds {trained} but no last.pt, so the run cannot go on from where it "
+        "stopped and restarting from epoch 1 would overwrite that best.pt: move it away or pass "
+        "--overwrite to train again from epoch 1, or train into another --out"
+    )
 
 
 def _remove_run_files(out: Path, keep: tuple[str, ...] = ()) -> None:
