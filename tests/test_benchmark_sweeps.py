@@ -114,7 +114,7 @@ def test_each_horizons_crop_reaches_a_brisk_walk_ahead_and_keeps_the_agent_insid
     crop = horizon.horizon_crop(seconds)
     preset = PRESETS["cpu"]["crop"]["long"]
     spec = CropSpec(grid=preset["grid"], **crop)  # validates: the agent lies inside
-    half = spec.grid * spec.meters_per_cell / 2
+    half = spec.extent_m / 2
     assert spec.lookahead_m + half >= 1.5 * seconds
     if seconds <= 30:
         assert crop == {"meters_per_cell": preset["meters_per_cell"], "lookahead_m": preset["lookahead_m"]}
