@@ -31,12 +31,27 @@ ENV_NAME = f"dilong_env:{ENV_ID}"
 
 
 # --------------------------------------------------------------------------- scenes and env configs
-def default_eval_scenes(scenes: list[str], data_root: DataRootLike = None) -> list[str]:
-    """The held-apart evaluation scenes for training scenes of one dataset (`catalog.scene_split`)."""
+def _dataset(scenes: list[str]) -> str:
+    """The one dataset training scenes come from (their ids' prefix)."""
     datasets = {s.split(":", 1)[0] for s in scenes}
     if len(datasets) != 1:
         raise ValueError(f"training scenes mix datasets {sorted(datasets)}; pass eval_scenes explicitly")
-    return catalog.scene_split(datasets.pop(), data_root)[1]
+    return datasets.pop()
+
+
+def default_test_scenes(scenes: list[str], data_root: DataRootLike = None) -> list[str]:
+    """The held-apart test scenes, where results are reported, for training scenes of one dataset."""
+    return catalog.scene_split(_dataset(scenes), data_root)[1]
+
+
+def default_eval_scenes(scenes: list[str], data_root: DataRootLike = None) -> list[str]:
+    """The scenes a run is evaluated on while it trains, which also pick its ``best/`` model.
+
+    The dataset's validation scenes (`catalog.validation_scenes`: ``plaza-4`` for the embedded
+    plaza), so that choice is not made on the test scenes; where the default split has none (SDD,
+    inD) its test scenes (`default_test_scenes`), which `agents.train` then warns about.
+    """
+    return catalog.validation_scenes(_dataset(scenes)) or default_test_scenes(scenes, data_root)
 
 
 def make_env_config(config: TrainConfig, scenes: list[str]) -> dict[str, Any]:

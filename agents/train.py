@@ -28,10 +28,13 @@ the envs seeded by (seed, checkpoint steps). A folder that holds a run is never 
 again without ``resume``.
 
 Default train / eval split (`predictors.data.catalog.scene_split`): the embedded scene trains on
-``synthetic:plaza`` and evaluates on ``synthetic:plaza-5`` (another seed of the generator, i.e.
-another "video"); SDD trains on the TrajNet training videos present under the data root and
-evaluates on its test videos (`predictors.data.splits.SDD_TEST_VIDEOS`); inD on recordings 07+ and
-tests on 00-06. Evaluation scenes never overlap the training scenes unless ``allow_eval_overlap`` is set.
+``synthetic:plaza`` and is evaluated while it trains (which picks ``best/``) on the validation seed
+``synthetic:plaza-4``, neither it nor the test seed ``synthetic:plaza-5`` that results are reported
+on (`catalog.validation_scenes`); SDD trains on the TrajNet training videos present under the data
+root and is evaluated on its test videos (`predictors.data.splits.SDD_TEST_VIDEOS`), inD on
+recordings 07+ and on 00-06: their default splits have no validation videos, so training warns
+that best/ is picked on test. Evaluation scenes never overlap the training scenes unless
+``allow_eval_overlap`` is set.
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ from agents.envs import (
     build_vec_env,
     check_training_scenes,
     default_eval_scenes,
+    default_test_scenes,
     forecast_checkpoint,
     generate_eval_episodes,
     make_env_config,
@@ -236,15 +240,26 @@ def _forecast_setting(config: TrainConfig) -> str:
 
 
 def _eval_setup(
-    config: TrainConfig, train_scenes: list[str], root: DataRoot
+    config: TrainConfig, train_scenes: list[str], root: DataRoot, resumed_scenes: list[str] | None = None
 ) -> tuple[list[Episode], list[str], dict]:
-    """(episodes, eval scenes, manifest meta) of a run, checked to be held apart from training."""
+    """(episodes, eval scenes, manifest meta) of a run, checked to be held apart from training.
+
+    ``resumed_scenes``: the eval scenes a resumed run recorded, which it keeps where the config
+    names none, so its evaluations stay one series when the default changes (runs begun before
+    `default_eval_scenes` chose validation scenes were evaluated on the test scenes).
+    """
     if config.eval_episodes is not None:
         episodes = read_manifest(config.eval_episodes)
         eval_scenes = sorted({e.scene for e in episodes})
     else:
-        patterns = config.eval_scenes or default_eval_scenes(train_scenes, root)
+        patterns = config.eval_scenes or resumed_scenes or default_eval_scenes(train_scenes, root)
         eval_scenes = catalog.expand_scenes(patterns, root)
+        if config.eval_scenes is None and eval_scenes == default_test_scenes(train_scenes, root):
+            log.warning(
+                "evaluating on the test scenes while training, which also pick best/ (this dataset's "
+                "default split has no validation scenes): report model.zip, or pass --eval-episodes "
+                "a manifest of validation episodes"
+            )
     overlap = sorted(set(eval_scenes) & set(train_scenes))
     if overlap and not config.allow_eval_overlap:
         raise ValueError(
@@ -284,7 +299,10 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     root = DataRoot.resolve(config.data_root)  # the envs get the config's string and resolve it themselves
     train_scenes = catalog.expand_scenes(config.scenes, root)
-    episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root)
+    resumed_scenes = None
+    if previous is not None:
+        resumed_scenes = json.loads((out / "train_config.json").read_text()).get("eval_scenes")
+    episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root, resumed_scenes)
     env_config = make_env_config(config, train_scenes)
     eval_env_config = make_env_config(config, eval_scenes)
     if previous is not None:  # a resumed run forecasts with the weights it began with

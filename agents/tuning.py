@@ -69,9 +69,6 @@ NET_ARCHS: dict[str, list[int]] = {"small": [64, 64], "medium": [128, 128], "lar
 #: TrainConfig fields a study sets per trial itself, so ``base`` may not.
 TRIAL_KEYS = ("seed", "out", "total_steps", "eval_scenes", "eval_episodes", "n_eval_episodes", "eval_seed",
               "eval_freq", "checkpoint_freq")  # fmt: skip
-#: The embedded plaza's validation scene: a seed of the generator that is neither the training
-#: scene (``plaza``) nor the test scene (``plaza-5``, `predictors.data.catalog.scene_split`).
-SYNTHETIC_VAL_SCENE = "synthetic:plaza-4"
 STUDY_FILE = "study.journal"
 SUMMARY_FILE = "tuning.json"
 
@@ -193,7 +190,7 @@ def trial_config(
 
 def validation_scenes(config: TuneConfig, data_root: str | None = None) -> list[str]:
     """The study's validation scenes, checked to be apart from its training and test scenes."""
-    from agents.envs import default_eval_scenes
+    from agents.envs import default_test_scenes
     from predictors.data import catalog
     from predictors.data.root import DataRoot
 
@@ -206,13 +203,13 @@ def validation_scenes(config: TuneConfig, data_root: str | None = None) -> list[
                 "val_scenes (--val-scenes) is needed for training scenes other than the embedded plaza: "
                 "name scenes held apart from both training and the scenes you report results on"
             )
-        val = [SYNTHETIC_VAL_SCENE]
+        val = [catalog.SYNTHETIC_VAL_SCENE]
     else:
         val = catalog.expand_scenes(config.val_scenes, root)
     overlap = sorted(set(val) & set(train))
     if overlap:
         raise ValueError(f"validation scenes {overlap} are also training scenes; tune on held-apart scenes")
-    test = sorted(set(val) & set(default_eval_scenes(train, root)))
+    test = sorted(set(val) & set(default_test_scenes(train, root)))
     if test:
         raise ValueError(
             f"validation scenes {test} are the default test scenes results are reported on; choosing "

@@ -18,7 +18,7 @@ from agents.train import latest_checkpoint, train
 from agents.train_config import TrainConfig
 from benchmarks.cli.main import main
 from dilong_env.env import DiLongCrowdEnv
-from dilong_env.episodes import write_manifest
+from dilong_env.episodes import read_manifest, write_manifest
 from predictors.integrity import ChecksumError
 from tests.test_learning import SMALL_NET, _near_goal_episode
 
@@ -167,3 +167,18 @@ def test_a_linear_learning_rate_falls_to_zero_and_a_resumed_run_goes_on_along_it
     assert PPO.load(run / "model.zip").policy.optimizer.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError, match="learning_rate_schedule must be one of"):
         TrainConfig(learning_rate_schedule="cosine")
+
+
+def test_a_run_is_evaluated_on_validation_and_a_resumed_one_keeps_its_recorded_scenes(tmp_path: Path) -> None:
+    # the default in-training evaluation (which picks best/) is the validation plaza, not the test
+    # one; a run begun when the default was the test plaza keeps that series when it is resumed
+    config = _config(tmp_path, ROLLOUT, eval_episodes=None, allow_eval_overlap=False, n_eval_episodes=1)
+    run = train(config, progress=False)
+    saved = json.loads((run / "train_config.json").read_text())
+    assert saved["eval_scenes"] == ["synthetic:plaza-4"] and saved["train_scenes"] == ["synthetic:plaza"]
+    saved["eval_scenes"] = ["synthetic:plaza-5"]  # as a run from before the validation default
+    (run / "train_config.json").write_text(json.dumps(saved))
+    train(_config(tmp_path, 2 * ROLLOUT, eval_episodes=None, allow_eval_overlap=False, n_eval_episodes=1),
+          progress=False, resume=True)  # fmt: skip
+    assert json.loads((run / "train_config.json").read_text())["eval_scenes"] == ["synthetic:plaza-5"]
+    assert [e.scene for e in read_manifest(run / "eval_episodes.json")] == ["synthetic:plaza-5"]

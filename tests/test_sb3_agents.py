@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import gymnasium as gym
 import numpy as np
@@ -16,18 +17,21 @@ from agents.envs import (
     ManifestEpisodes,
     build_vec_env,
     check_training_scenes,
+    default_eval_scenes,
+    default_test_scenes,
     generate_eval_episodes,
     make_env_config,
 )
 from agents.features import CrowdFeaturesExtractor, infer_crowd_shapes
 from agents.policies import resolve_policy
 from agents.sb3_policy import SB3Policy, load_policy
-from agents.train import build_model, train
+from agents.train import _eval_setup, build_model, train
 from agents.train_config import TrainConfig
 from dilong_env.config import DEFAULT_CONFIG, merge_config
 from dilong_env.episodes import read_manifest
 from dilong_env.observations import make_observation_type
 from predictors.data import catalog
+from predictors.data.root import DataRoot
 
 # no forecast cache on disk, short episodes: keeps every env here fast and side-effect free
 FAST_ENV = {"forecast": {"cache": False}, "episode": {"max_time": 12.0}}
@@ -311,6 +315,20 @@ def test_training_scenes_without_an_episode_are_refused_at_the_start(data_root) 
     check_training_scenes(random)  # random start/goal pairs need no track
 
 
+def test_in_training_evaluation_is_on_validation_where_the_split_has_it(data_root, caplog) -> None:
+    # the embedded plaza: the validation seed, apart from the training and the test seed
+    plaza = ["synthetic:plaza"]
+    assert default_eval_scenes(plaza) == ["synthetic:plaza-4"]
+    assert not set(default_eval_scenes(plaza)) & set(default_test_scenes(plaza) + plaza)
+    # SDD's default split has no validation video: its test videos, and training says so
+    sdd = catalog.scene_split("sdd", data_root)[0]
+    assert default_eval_scenes(sdd, data_root) == default_test_scenes(sdd, data_root)
+    config = TrainConfig(forecast="none", scenes=sdd, data_root=str(data_root), n_eval_episodes=1)
+    with caplog.at_level(logging.WARNING, logger="agents.train"):
+        _eval_setup(config, sdd, DataRoot.resolve(data_root))
+    assert "test scenes while training" in caplog.text and "best/" in caplog.text
+
+
 def test_eval_scenes_must_be_held_apart(tmp_path) -> None:
     config = TrainConfig(eval_scenes=["synthetic:plaza"], env_config=FAST_ENV, out=str(tmp_path))
     with pytest.raises(ValueError, match="also training scenes"):
@@ -353,9 +371,9 @@ def test_ppo_training_writes_a_run(ppo_run) -> None:
     stats = json.loads((ppo_run / "train_stats.json").read_text())
     assert stats["total_timesteps"] == 256 and stats["env_steps_per_second"] > 0
     run = json.loads((ppo_run / "train_config.json").read_text())
-    assert run["eval_scenes"] == ["synthetic:plaza-5"] and run["train_scenes"] == ["synthetic:plaza"]
+    assert run["eval_scenes"] == ["synthetic:plaza-4"] and run["train_scenes"] == ["synthetic:plaza"]
     episodes = read_manifest(ppo_run / "eval_episodes.json")
-    assert len(episodes) == 2 and all(e.scene == "synthetic:plaza-5" for e in episodes)
+    assert len(episodes) == 2 and all(e.scene == "synthetic:plaza-4" for e in episodes)
     evaluations = np.load(ppo_run / "eval" / "evaluations.npz")
     assert evaluations["results"].shape == (1, 2)
 

@@ -20,7 +20,6 @@ from optuna.trial import TrialState
 
 from agents.train_config import TrainConfig
 from agents.tuning import (
-    SYNTHETIC_VAL_SCENE,
     PruneCallback,
     TuneConfig,
     _study,
@@ -34,6 +33,7 @@ from agents.tuning import (
 )
 from benchmarks.cli.main import main as dilong
 from predictors.cli import json_object
+from predictors.data.catalog import SYNTHETIC_VAL_SCENE
 from predictors.integrity import verify_json
 
 TINY = {"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1}

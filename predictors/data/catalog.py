@@ -326,6 +326,19 @@ def load_windows(
 # --------------------------------------------------------------------------- scene lists and splits
 #: Held-apart evaluation scene of the embedded dataset (plaza seed 5, the synthetic test "video").
 SYNTHETIC_EVAL_SCENE = "synthetic:plaza-5"
+#: The embedded dataset's validation scene (plaza seed 4): neither the training scene nor the test
+#: scene, so what is chosen on it (a run's best/ model, a study's hyperparameters) is not chosen
+#: on the numbers that are reported.
+SYNTHETIC_VAL_SCENE = "synthetic:plaza-4"
+
+
+def validation_scenes(dataset: str) -> list[str] | None:
+    """Default validation scenes of a dataset, apart from its `scene_split` training and test scenes.
+
+    ``synthetic``: ``plaza-4``. None for SDD and inD, whose default splits train on every video
+    that is not a test video (TrajNet's and the inD protocol's splits have no validation videos).
+    """
+    return [SYNTHETIC_VAL_SCENE] if dataset == "synthetic" else None
 
 
 def expand_scenes(patterns: str | list[str] | tuple[str, ...], data_root: DataRootLike = None) -> list[str]:
