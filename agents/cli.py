@@ -212,7 +212,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--eval-episodes",
         default=None,
-        help="held-apart manifest: a path or a shipped name (sdd-test, plaza-5; default: generated)",
+        help="manifest evaluated on while training, which picks best/: a path or a shipped name "
+        "(default: generated on the validation scenes, synthetic:plaza-4 for the plaza; SDD's test videos)",
     )
     p.add_argument("--n-envs", type=int, default=None, help="envs stepped together (default 16)")
     p.add_argument(
