@@ -254,7 +254,8 @@ def _eval_setup(
     else:
         patterns = config.eval_scenes or resumed_scenes or default_eval_scenes(train_scenes, root)
         eval_scenes = catalog.expand_scenes(patterns, root)
-        if config.eval_scenes is None and eval_scenes == default_test_scenes(train_scenes, root):
+        defaulted = config.eval_scenes is None and resumed_scenes is None
+        if defaulted and eval_scenes == default_test_scenes(train_scenes, root):
             log.warning(
                 "evaluating on the test scenes while training, which also pick best/ (this dataset's "
                 "default split has no validation scenes): report model.zip, or pass --eval-episodes "
