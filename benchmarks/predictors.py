@@ -43,7 +43,8 @@ def pool_checkpoints(results: list[dict]) -> dict:
     """One record from the results of several checkpoints of a method (training seeds).
 
     Each metric is the mean of the checkpoints' means and its ``_std`` the standard deviation
-    across them; ``per_checkpoint`` keeps each one's scores (with their sampling std).
+    across them (ddof 1, as `benchmarks.sweeps.pool_training_seeds` pools a sweep's seeds);
+    ``per_checkpoint`` keeps each one's scores (with their sampling std).
     """
     from predictors.evaluation import METRICS, mean_and_std
 
@@ -52,7 +53,7 @@ def pool_checkpoints(results: list[dict]) -> dict:
     pooled = {k: v for k, v in results[0].items() if k not in METRICS and not k.endswith("_std")}
     pooled["checkpoint"] = [r["checkpoint"] for r in results]
     pooled["training_seeds"] = len(results)
-    pooled.update(mean_and_std(results))
+    pooled.update(mean_and_std(results, ddof=1))
     pooled["per_checkpoint"] = [
         {"checkpoint": r["checkpoint"], **{k: r.get(k) for m in METRICS for k in (m, f"{m}_std")}}
         for r in results

@@ -221,15 +221,17 @@ def evaluate(
     return {**result, **mean_and_std(per_seed)}
 
 
-def mean_and_std(runs: list[dict]) -> dict:
+def mean_and_std(runs: list[dict], ddof: int = 0) -> dict:
     """``metric`` and ``metric_std`` of every metric in :data:`METRICS` over runs (dicts of scores).
 
-    Missing (None) and non-finite values are left out; a metric with none left is None.
+    Missing (None) and non-finite values are left out; a metric with none left is None, and its
+    std is None with no more than ``ddof`` values. ``ddof`` 0: the spread of the sampling seeds
+    themselves; 1: the sample std, for training seeds drawn to judge a difference between methods.
     """
     out: dict = {}
     for metric in METRICS:
         values = np.array([np.nan if r.get(metric) is None else r[metric] for r in runs], dtype=np.float64)
         finite = values[np.isfinite(values)]
         out[metric] = float(finite.mean()) if finite.size else None
-        out[f"{metric}_std"] = float(finite.std()) if finite.size else None
+        out[f"{metric}_std"] = float(finite.std(ddof=ddof)) if finite.size > ddof else None
     return out

@@ -69,11 +69,12 @@ def test_checkpoints_of_one_method_pool_into_mean_and_std_across_them() -> None:
         for i, (a, f) in enumerate([(60.0, 120.0), (70.0, 130.0), (80.0, 150.0)])
     ]  # fmt: skip
     pooled = bench.pool_checkpoints(runs)
-    assert pooled["ade"] == 70.0 and abs(pooled["ade_std"] - (200 / 3) ** 0.5) < 1e-9
+    # the sample std across training seeds (ddof 1): sqrt(200 / 2) = 10, not sqrt(200 / 3)
+    assert pooled["ade"] == 70.0 and abs(pooled["ade_std"] - 10.0) < 1e-9
     assert abs(pooled["fde"] - 400 / 3) < 1e-9 and pooled["kde_nll"] is None
     assert pooled["training_seeds"] == 3 and pooled["checkpoint"] == ["s0.pt", "s1.pt", "s2.pt"]
     assert [r["fde"] for r in pooled["per_checkpoint"]] == [120.0, 130.0, 150.0]
     assert pooled["per_checkpoint"][0]["fde_std"] == 1.0  # each keeps its sampling spread
     assert bench.pool_checkpoints(runs[:1]) is runs[0]
     text = bench.markdown({"records": [{"method": "Di-Long", "quoted": False, **pooled}]})
-    assert "Di-Long: over training seeds" in text and "70.00 +- 8.16" in text
+    assert "Di-Long: over training seeds" in text and "70.00 +- 10.00" in text
