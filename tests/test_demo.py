@@ -23,6 +23,7 @@ def test_demo_on_the_embedded_scene(tmp_path: Path, capsys, monkeypatch, cache_d
         "forecast-mpc",
         "ppo-dilong-plaza (dilong)",
         "ppo-dilong-plaza-v2 (dilong)",
+        "ppo-dilong-plaza-v3 (dilong)",
         "ppo-none-plaza (none)",
     ]
     assert all(0.0 <= r["success_rate"] <= 1.0 for r in summary["navigation"]["synthetic"])
