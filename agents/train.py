@@ -300,16 +300,13 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     root = DataRoot.resolve(config.data_root)  # the envs get the config's string and resolve it themselves
     train_scenes = catalog.expand_scenes(config.scenes, root)
-    resumed_scenes = None
-    if previous is not None:
-        resumed_scenes = json.loads((out / "train_config.json").read_text()).get("eval_scenes")
-    episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root, resumed_scenes)
+    # what a resumed run recorded: the eval scenes and the forecast weights it began with
+    recorded = json.loads((out / "train_config.json").read_text()) if previous is not None else {}
+    episodes, eval_scenes, meta = _eval_setup(config, train_scenes, root, recorded.get("eval_scenes"))
     env_config = make_env_config(config, train_scenes)
     eval_env_config = make_env_config(config, eval_scenes)
     if previous is not None:  # a resumed run forecasts with the weights it began with
-        pinned = forecast_checkpoint(
-            json.loads((out / "train_config.json").read_text()).get("env_config") or {}
-        )
+        pinned = forecast_checkpoint(recorded.get("env_config") or {})
         for cfg in (env_config, eval_env_config):
             if pinned and cfg["predictor"] == "dilong":
                 cfg["predictor_kwargs"] = {**cfg["predictor_kwargs"], "checkpoint": pinned}
