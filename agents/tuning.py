@@ -203,7 +203,7 @@ def validation_scenes(config: TuneConfig, data_root: str | None = None) -> list[
                 "val_scenes (--val-scenes) is needed for training scenes other than the embedded plaza: "
                 "name scenes held apart from both training and the scenes you report results on"
             )
-        val = [catalog.SYNTHETIC_VAL_SCENE]
+        val = catalog.validation_scenes("synthetic")  # the scenes are the plaza's (checked above)
     else:
         val = catalog.expand_scenes(config.val_scenes, root)
     overlap = sorted(set(val) & set(train))
