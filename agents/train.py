@@ -60,6 +60,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+from agents.bounded_policy import BoundedMeanPolicy
 from agents.callbacks import (
     CHECKPOINT_MODEL,
     CHECKPOINT_NORMALIZATION,
@@ -204,8 +205,12 @@ def build_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
     }
     if config.algo == "ppo":
         policy_kwargs["share_features_extractor"] = config.share_features_extractor
+        policy: str | type[BoundedMeanPolicy] = "MultiInputPolicy"
+        if config.action_mean_bound is not None:
+            policy = BoundedMeanPolicy
+            policy_kwargs["action_mean_bound"] = float(config.action_mean_bound)
         return PPO(
-            "MultiInputPolicy",
+            policy,
             env,
             n_steps=config.n_steps,
             n_epochs=config.n_epochs,

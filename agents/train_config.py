@@ -91,6 +91,10 @@ class TrainConfig:
     # initial log std of the Gaussian policy (in [-1, 1] action units): std 0.37, so early
     # episodes are not decided by the noise (log std 0 collided in 0.7 of them at random)
     log_std_init: float = -1.0
+    # PPO: the Gaussian's mean squashed to +-this (`agents.bounded_policy`), so it cannot drift past
+    # the action bound, where every sample is the same action and the policy stops exploring
+    # below top speed; None: SB3's unbounded mean (the runs before this switch)
+    action_mean_bound: float | None = None
     # imitation before RL (agents.pretrain): the planner the policy first imitates (None = none),
     # env steps per round (extra to total_steps), DAgger rounds after plain cloning, fit epochs
     bc_teacher: str | None = None
@@ -160,6 +164,14 @@ class TrainConfig:
                 "bc_teacher and residual cannot be combined: imitation fits the policy's action, a "
                 "residual policy's action is a correction to its planner"
             )
+        if self.action_mean_bound is not None:
+            bound = self.action_mean_bound
+            if isinstance(bound, bool) or not (isinstance(bound, int | float) and bound > 0):
+                raise ValueError(f"action_mean_bound must be None or positive, got {bound!r}")
+            if self.algo != "ppo":
+                raise ValueError(
+                    f"action_mean_bound is for PPO's Gaussian policy; {self.algo} squashes its own actions"
+                )
         counts = ("n_envs", "workers", "total_steps", "n_eval_episodes", "n_steps", "batch_size", "n_epochs")
         if self.bc_rounds < 0:
             raise ValueError(f"bc_rounds must be at least 0, got {self.bc_rounds}")

@@ -12,6 +12,7 @@ import torch as th
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from agents.bounded_policy import BoundedMeanPolicy
 from agents.envs import (
     ENV_NAME,
     ManifestEpisodes,
@@ -453,10 +454,17 @@ def test_expand_scenes_keeps_order_and_drops_duplicates() -> None:
     assert catalog.expand_scenes("synthetic:plaza") == ["synthetic:plaza"]
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
-def test_saved_model_reloads_with_identical_actions(algo: str, tmp_path) -> None:
+@pytest.mark.parametrize(("algo", "bound"), [("ppo", None), ("sac", None), ("ppo", 1.1)])
+def test_saved_model_reloads_with_identical_actions(algo: str, bound: float | None, tmp_path) -> None:
     config = TrainConfig(
-        algo=algo, n_steps=32, batch_size=16, n_epochs=1, learning_starts=16, env_config=FAST_ENV, **TINY
+        algo=algo,
+        n_steps=32,
+        batch_size=16,
+        n_epochs=1,
+        learning_starts=16,
+        env_config=FAST_ENV,
+        action_mean_bound=bound,
+        **TINY,
     )
     env_config = make_env_config(config, ["synthetic:plaza"])
     venv = build_vec_env(env_config, 1)
@@ -471,9 +479,39 @@ def test_saved_model_reloads_with_identical_actions(algo: str, tmp_path) -> None
     before, _ = model.predict(batch, deterministic=True)
     model.save(tmp_path / "model.zip")
     loaded = load_policy(tmp_path / "model.zip", device="cpu")
-    assert type(loaded) is type(model)
+    assert type(loaded) is type(model) and type(loaded.policy) is type(model.policy)
+    assert getattr(loaded.policy, "action_mean_bound", None) == bound
     after, _ = loaded.predict(batch, deterministic=True)
     np.testing.assert_array_equal(before, after)
+
+
+def test_bounded_mean_policy_keeps_its_mean_within_the_bound_and_is_checked() -> None:
+    config = TrainConfig(forecast="none", env_config=FAST_ENV, action_mean_bound=1.1, **TINY)
+    venv = _plaza_venv(config)
+    policy = build_model(config, venv).policy
+    assert isinstance(policy, BoundedMeanPolicy)
+    samples = [venv.observation_space.sample() for _ in range(64)]
+    obs = {k: th.as_tensor(np.stack([o[k] for o in samples])) for k in samples[0]}
+    venv.close()
+    with th.no_grad():
+        untrained = policy.get_distribution(obs).distribution.mean
+        # an untrained head is near 0, where bound * tanh is linear: SB3's head scaled by the bound
+        linear = policy.action_net[0](policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
+        assert th.allclose(untrained, 1.1 * linear, atol=1e-4)
+        policy.action_net[0].weight.mul_(1e4)  # a head that wants far past the bounds
+        mean = policy.get_distribution(obs).distribution.mean
+    assert mean.abs().max() <= 1.1 and mean.abs().max() > 1.0
+    unbounded = build_model(TrainConfig(forecast="none", env_config=FAST_ENV, **TINY), _plaza_venv(config))
+    assert not isinstance(unbounded.policy, BoundedMeanPolicy)  # the default: SB3's own policy
+    for bad in (0.0, -1.0, True):
+        with pytest.raises(ValueError, match="action_mean_bound must be None or positive"):
+            TrainConfig(action_mean_bound=bad)
+    with pytest.raises(ValueError, match="sac squashes its own"):
+        TrainConfig(algo="sac", action_mean_bound=1.1)
+
+
+def _plaza_venv(config: TrainConfig) -> DummyVecEnv:
+    return DummyVecEnv([lambda: gym.make(ENV_NAME, config=make_env_config(config, ["synthetic:plaza"]))])
 
 
 def test_kinematics_policy_accepts_forecast_observations() -> None:
