@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -486,7 +487,9 @@ def test_saved_model_reloads_with_identical_actions(algo: str, bound: float | No
 
 
 def test_bounded_mean_policy_keeps_its_mean_within_the_bound_and_is_checked() -> None:
-    config = TrainConfig(forecast="none", env_config=FAST_ENV, action_mean_bound=1.1, **TINY)
+    config = TrainConfig(
+        forecast="none", env_config=FAST_ENV, action_mean_bound=1.1, n_steps=32, batch_size=16, **TINY
+    )
     venv = _plaza_venv(config)
     policy = build_model(config, venv).policy
     assert isinstance(policy, BoundedMeanPolicy)
@@ -501,7 +504,7 @@ def test_bounded_mean_policy_keeps_its_mean_within_the_bound_and_is_checked() ->
         policy.action_net[0].weight.mul_(1e4)  # a head that wants far past the bounds
         mean = policy.get_distribution(obs).distribution.mean
     assert mean.abs().max() <= 1.1 and mean.abs().max() > 1.0
-    unbounded = build_model(TrainConfig(forecast="none", env_config=FAST_ENV, **TINY), _plaza_venv(config))
+    unbounded = build_model(dataclasses.replace(config, action_mean_bound=None), _plaza_venv(config))
     assert not isinstance(unbounded.policy, BoundedMeanPolicy)  # the default: SB3's own policy
     for bad in (0.0, -1.0, True):
         with pytest.raises(ValueError, match="action_mean_bound must be None or positive"):
