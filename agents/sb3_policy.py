@@ -287,12 +287,16 @@ class SB3Policy:
         if self.residual is not None:
             self.residual.reset(env)
 
-    def act(self, obs: dict[str, np.ndarray], env: gym.Env | None = None) -> np.ndarray:
-        """The model's action for one observation (keys the model lacks, e.g. forecasts, are dropped)."""
+    def model_input(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """An env observation as the model reads it: only its keys, normalised as in training."""
         seen = {k: obs[k] for k in self.keys}
         if self.normalization is not None:
             seen = self.normalization.normalize_obs(seen)
-        action, _ = self.model.predict(seen, deterministic=self.deterministic)
+        return seen
+
+    def act(self, obs: dict[str, np.ndarray], env: gym.Env | None = None) -> np.ndarray:
+        """The model's action for one observation (keys the model lacks, e.g. forecasts, are dropped)."""
+        action, _ = self.model.predict(self.model_input(obs), deterministic=self.deterministic)
         if self.residual is not None:
             return self.residual.action(obs, action)
         return np.asarray(action, np.float32)

@@ -47,10 +47,7 @@ def gaussian_states(policy: Any, env: Any, episodes: list, seed: int = 0, progre
         policy.reset(env)
         done = False
         while not done:
-            seen = {k: obs[k] for k in policy.keys}
-            if policy.normalization is not None:
-                seen = policy.normalization.normalize_obs(seen)
-            tensor, _ = model.policy.obs_to_tensor(seen)
+            tensor, _ = model.policy.obs_to_tensor(policy.model_input(obs))
             with th.no_grad():
                 dist = model.policy.get_distribution(tensor).distribution
             means.append(dist.mean.cpu().numpy()[0])

@@ -519,7 +519,7 @@ def _plaza_venv(config: TrainConfig) -> DummyVecEnv:
 
 def test_kinematics_policy_accepts_forecast_observations() -> None:
     config = TrainConfig(forecast="none", env_config=FAST_ENV, **TINY)
-    kin_env = DummyVecEnv([lambda: gym.make(ENV_NAME, config=make_env_config(config, ["synthetic:plaza"]))])
+    kin_env = _plaza_venv(config)
     policy = SB3Policy(build_model(config, kin_env), name="ppo-none")
     kin_env.close()
     fc_env = gym.make(ENV_NAME, config=make_env_config(TrainConfig(env_config=FAST_ENV), ["synthetic:plaza"]))
